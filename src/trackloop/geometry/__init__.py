@@ -1,0 +1,41 @@
+"""Batched rigid transforms of shape ``(..., 4, 4)`` and the paper's error measures."""
+
+from trackloop.geometry.transforms import (
+    PAPER_DIRECTION_V,
+    TRISECTRIX,
+    check_rigid,
+    compose,
+    identity,
+    inverse,
+    make_pose,
+    orthonormalize,
+    pose_from_rotvec,
+    power,
+    project_to_so3,
+    rigidity_error,
+    rotation_about_axis,
+    rotation_angle,
+    rotation_angle_deg,
+    translation_norm,
+    unit_vector,
+)
+
+__all__ = [
+    "PAPER_DIRECTION_V",
+    "TRISECTRIX",
+    "check_rigid",
+    "compose",
+    "identity",
+    "inverse",
+    "make_pose",
+    "orthonormalize",
+    "pose_from_rotvec",
+    "power",
+    "project_to_so3",
+    "rigidity_error",
+    "rotation_about_axis",
+    "rotation_angle",
+    "rotation_angle_deg",
+    "translation_norm",
+    "unit_vector",
+]
