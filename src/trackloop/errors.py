@@ -20,9 +20,9 @@ class NotRigidError(InputError):
     """A 4x4 matrix that should be a rigid transform is not one."""
 
 
-class Unreachable(TrackloopError):  # noqa: N818 - the name is the domain's word
+class Unreachable(TrackloopError):
     """A commanded pose cannot be reached (workspace, joint limit, IK failure)."""
 
 
-class NoMeasurement(TrackloopError):  # noqa: N818
+class NoMeasurement(TrackloopError):
     """The tracker has no valid measurement (markers out of view or out of volume)."""

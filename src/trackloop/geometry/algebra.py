@@ -9,6 +9,7 @@ rigid input. They exist for the report's comparison, never for driving a robot.
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
@@ -27,6 +28,14 @@ class PoseAlgebra(Protocol[P]):
 
     def power(self, a: P, gain: float) -> P: ...
 
+    def relative(self, a: P, b: P) -> P:
+        """``a^-1 b``."""
+        ...
+
+    def conjugate(self, a: P, b: P) -> P:
+        """``a b a^-1``."""
+        ...
+
     def rigid(self, a: P) -> P:
         """Return ``a`` made exactly rigid again (projection onto SE(3))."""
         ...
@@ -44,6 +53,12 @@ class MatrixAlgebra:
     def power(self, a: Any, gain: float) -> Any:
         return transforms.power(a, gain)
 
+    def relative(self, a: Any, b: Any) -> Any:
+        return self.compose(self.inverse(a), b)
+
+    def conjugate(self, a: Any, b: Any) -> Any:
+        return self.compose(self.compose(a, b), self.inverse(a))
+
     def rigid(self, a: Any) -> Any:
         return transforms.orthonormalize(a)
 
@@ -60,6 +75,12 @@ class QuatAlgebra:
     def power(self, a: Any, gain: float) -> Any:
         return quat.power(a, gain)
 
+    def relative(self, a: Any, b: Any) -> Any:
+        return quat.relative(a, b)
+
+    def conjugate(self, a: Any, b: Any) -> Any:
+        return quat.conjugate(a, b)
+
     def rigid(self, a: Any) -> Any:
         return quat.normalized(a)
 
@@ -68,7 +89,16 @@ class NaiveInverseAlgebra(MatrixAlgebra):
     """Plain floating-point matrices: general ``inv`` and no re-orthonormalisation."""
 
     def inverse(self, a: Any) -> Any:
-        return np.linalg.inv(a)
+        # As MATLAB's inv: a singular matrix gives non-finite entries, not an exception.
+        try:
+            return np.linalg.inv(a)
+        except np.linalg.LinAlgError:
+            flat = np.asarray(a).reshape(-1, 4, 4)
+            out = np.full_like(flat, np.nan)
+            for i, m in enumerate(flat):
+                with contextlib.suppress(np.linalg.LinAlgError):
+                    out[i] = np.linalg.inv(m)
+            return out.reshape(np.shape(a))
 
     def rigid(self, a: Any) -> Any:
         return a

@@ -40,10 +40,14 @@ class QuatPoses:
         return int(self.q.shape[1])
 
     @staticmethod
-    def from_matrix(T: ArrayLike) -> QuatPoses:
-        """From ``(n, 4, 4)`` (or ``(4, 4)``, giving n = 1) rigid matrices."""
+    def from_matrix(T: ArrayLike, assume_rigid: bool = False) -> QuatPoses:
+        """From ``(n, 4, 4)`` (or ``(4, 4)``, giving n = 1) rigid matrices.
+
+        ``assume_rigid`` skips scipy's projection of each rotation block (10x faster); only for
+        input already known to be rigid.
+        """
         A = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
-        xyzw = Rotation.from_matrix(A[:, :3, :3]).as_quat()
+        xyzw = Rotation.from_matrix(A[:, :3, :3], assume_valid=assume_rigid).as_quat()
         q = np.ascontiguousarray(np.roll(xyzw, 1, axis=1).T)
         return QuatPoses(q, np.ascontiguousarray(A[:, :3, 3].T))
 
@@ -56,9 +60,9 @@ class QuatPoses:
         T[:, 3, 3] = 1.0
         return T
 
-    def take(self, idx: NDArray[np.intp] | NDArray[np.bool_]) -> QuatPoses:
-        """The sub-batch ``idx`` (indices or a boolean mask), as contiguous arrays."""
-        return QuatPoses(np.ascontiguousarray(self.q[:, idx]), np.ascontiguousarray(self.t[:, idx]))
+    def take(self, idx: NDArray[np.intp]) -> QuatPoses:
+        """The sub-batch at indices ``idx``."""
+        return QuatPoses(np.take(self.q, idx, axis=1), np.take(self.t, idx, axis=1))
 
 
 def _qmul(a: Array, b: Array) -> Array:
@@ -99,6 +103,19 @@ def inverse(a: QuatPoses) -> QuatPoses:
     """Rigid inverse of each pose."""
     qc = a.q * np.array([[1.0], [-1.0], [-1.0], [-1.0]])
     return QuatPoses(qc, -rotate(qc, a.t))
+
+
+def relative(a: QuatPoses, b: QuatPoses) -> QuatPoses:
+    """``a^-1 @ b`` fused (one rotation instead of two)."""
+    qc = a.q * np.array([[1.0], [-1.0], [-1.0], [-1.0]])
+    return QuatPoses(_qmul(qc, b.q), rotate(qc, b.t - a.t))
+
+
+def conjugate(a: QuatPoses, b: QuatPoses) -> QuatPoses:
+    """``a @ b @ a^-1`` fused: ``q = q_a q_b q_a*``, ``t = t_a + R_a t_b - R_q t_a``."""
+    qc = a.q * np.array([[1.0], [-1.0], [-1.0], [-1.0]])
+    q = _qmul(_qmul(a.q, b.q), qc)
+    return QuatPoses(q, a.t + rotate(a.q, b.t) - rotate(q, a.t))
 
 
 def normalized(a: QuatPoses) -> QuatPoses:

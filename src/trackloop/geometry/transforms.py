@@ -80,7 +80,7 @@ def identity(batch_shape: Sequence[int] = ()) -> Array:
 
 
 def make_pose(R: ArrayLike, t: ArrayLike) -> Array:
-    """Assemble ``(..., 4, 4)`` poses from rotations ``(..., 3, 3)`` and translations ``(..., 3)``."""
+    """Assemble poses ``(..., 4, 4)`` from rotations ``(..., 3, 3)``, translations ``(..., 3)``."""
     R_ = np.asarray(R, dtype=np.float64)
     t_ = np.asarray(t, dtype=np.float64)
     batch = np.broadcast_shapes(R_.shape[:-2], t_.shape[:-1])

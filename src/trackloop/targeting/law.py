@@ -15,23 +15,26 @@ from trackloop.geometry.algebra import MATRIX, PoseAlgebra
 P = TypeVar("P")
 
 
-def residual(T_tracker_tool: P, T_tracker_target: P, alg: PoseAlgebra[P] = MATRIX) -> P:  # type: ignore[assignment]
+def residual(T_tracker_tool: P, T_tracker_target: P, alg: PoseAlgebra[P] = MATRIX) -> P:
     """``R_j = M_j^-1 Tg``: the target pose seen from the current tool frame (paper, Fig. 2)."""
-    return alg.compose(alg.inverse(T_tracker_tool), T_tracker_target)
+    return alg.relative(T_tracker_tool, T_tracker_target)
 
 
 def correction(
-    T_tcp_tool_est: P, R_j: P, gain: float = 1.0, alg: PoseAlgebra[P] = MATRIX  # type: ignore[assignment]
+    T_tcp_tool_est: P,
+    R_j: P,
+    gain: float = 1.0,
+    alg: PoseAlgebra[P] = MATRIX,
 ) -> P:
     """``C*_j = X* R_j X*^-1`` (eq. 5): the tool-frame residual expressed as a TCP move.
 
     ``gain`` is the scaling factor of the group's earlier work (1 in the paper): the rotation
     angle and the translation of ``C*_j`` are both multiplied by it.
     """
-    C = alg.compose(alg.compose(T_tcp_tool_est, R_j), alg.inverse(T_tcp_tool_est))
+    C = alg.conjugate(T_tcp_tool_est, R_j)
     return alg.power(C, gain)
 
 
-def next_command(T_base_tcp: P, C_j: P, alg: PoseAlgebra[P] = MATRIX) -> P:  # type: ignore[assignment]
+def next_command(T_base_tcp: P, C_j: P, alg: PoseAlgebra[P] = MATRIX) -> P:
     """``B_{j+1} = B_j C*_j`` (eq. 6), kept a rigid transform (model.md, "A numerical trap")."""
     return alg.rigid(alg.compose(T_base_tcp, C_j))

@@ -108,8 +108,16 @@ class TargetingLoop:
             M = tracker.measure_tool()
             if M is None:
                 records.append(
-                    IterationRecord(moves, B, None, None, np.nan, np.nan, Decision.NO_MEASUREMENT,
-                                    message="no valid tool measurement (out of view or volume)")
+                    IterationRecord(
+                        moves,
+                        B,
+                        None,
+                        None,
+                        np.nan,
+                        np.nan,
+                        Decision.NO_MEASUREMENT,
+                        message="no valid tool measurement (out of view or volume)",
+                    )
                 )
                 return LoopResult(Decision.NO_MEASUREMENT, moves, last_mm, last_deg, tuple(records))
             R = law.residual(np.asarray(M, dtype=np.float64), target)
@@ -127,8 +135,13 @@ class TargetingLoop:
             try:
                 robot.move(B_next)
             except Unreachable as exc:
-                records.append(IterationRecord(moves, B, M, R, last_mm, last_deg,
-                                               Decision.UNREACHABLE, B_next, str(exc)))
+                records.append(
+                    IterationRecord(
+                        moves, B, M, R, last_mm, last_deg, Decision.UNREACHABLE, B_next, str(exc)
+                    )
+                )
                 return LoopResult(Decision.UNREACHABLE, moves, last_mm, last_deg, tuple(records))
-            records.append(IterationRecord(moves, B, M, R, last_mm, last_deg, Decision.MOVE, B_next))
+            records.append(
+                IterationRecord(moves, B, M, R, last_mm, last_deg, Decision.MOVE, B_next)
+            )
             moves += 1
