@@ -206,7 +206,8 @@ def plot_fig4(study: StudyResult, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 6), constrained_layout=True)
-    for var, color in zip(VARIATIONS, ("C0", "C1", "C2", "C3"), strict=True):
+    styles = (("C0", "o", 6), ("C1", "s", 5), ("C2", "^", 4), ("C3", "x", 4))
+    for var, (color, marker, size) in zip(VARIATIONS, styles, strict=True):
         m = study.metrics.get(var)
         if m is None or m.nmax_deg is None:
             continue
@@ -215,9 +216,11 @@ def plot_fig4(study: StudyResult, path: Path) -> None:
         ax.plot(
             x,
             y,
-            ".",
+            marker,
             color=color,
-            ms=4,
+            ms=size,
+            mfc="none",
+            ls="none",
             label=f"{LABELS[var].split()[0]} variations: max over values",
         )
         f = m.exp_fit
@@ -283,6 +286,15 @@ def alternatives(cfg: StudyConfig) -> list[Alternative]:
             "rigid",
         ),
         (
+            "rotation offset, left-multiplied",
+            "as above with B0 = P·B0_nom, T = P·T_nom",
+            cfg.with_(
+                side="left",
+                t_nominal=PoseSpec((20.0, 0.0, 0.0), cfg.t_nominal.translation_mm),
+            ),
+            "rigid",
+        ),
+        (
             "naive arithmetic: general inverse",
             "no re-orthonormalisation, inv() (model.md trap)",
             cfg,
@@ -304,6 +316,23 @@ def iterations_at(cfg: StudyConfig, n_theta_deg: float) -> tuple[int, int]:
     g = build_grid(one)
     r = run_batch(g.T_base_tcp0, g.T_tracker_target, g.T_tcp_tool_est, cfg.rule, cfg.gain)
     return int(np.median(r.iterations)), int(r.iterations.max())
+
+
+PAPER_TD_CHECK_DEG = 57.5
+
+
+def largest_converging_value(
+    study: StudyResult, var: Variation, n_theta_deg: float
+) -> float | None:
+    """Largest value of ``var`` such that every value up to it converges at ``n_theta_deg``
+    (``None`` if that ``N_theta`` is not on the grid or the first value already fails)."""
+    m = study.metrics.get(var)
+    if m is None or not np.any(np.isclose(m.n_theta_deg, n_theta_deg)):
+        return None
+    j = int(np.flatnonzero(np.isclose(m.n_theta_deg, n_theta_deg))[0])
+    ok = m.converged[:, j]
+    k = ok.size if ok.all() else int(np.argmin(ok))
+    return None if k == 0 else float(m.values[k - 1])
 
 
 def _fmt(x: float | None, spec: str = "g", unit: str = "") -> str:
@@ -402,6 +431,14 @@ def write_report_md(
         f"≈ 10 (experiment) | median {lit_med}, max {lit_max} |"
     )
     add("")
+    add(
+        "At the literature's calibration error the noise-free model needs "
+        f"{lit_max} moves at most (the contraction factor is 2 sin(0.86°) = 0.03 per move); the "
+        "paper's ≈ 10 comes from its experiments, where tracker noise near the 0.05° threshold "
+        "and the robot's own errors add moves (the lab preset of the digital twin models "
+        "them)."
+    )
+    add("")
     nmax_by = {v: M[v].nmax_by_value for v in VARIATIONS}
     dep_nmax = ", ".join(
         f"{v}: {min((x for x in d.values() if x is not None), default=float('nan')):g}–"
@@ -486,6 +523,28 @@ def write_report_md(
     for a in alts:
         add(_alt_row(a.label, a.why, a.study.metrics))
     add("")
+    add(
+        "Left and right multiplication give the same numbers while `B0_nom = I` and `T_nom` has "
+        "no rotation: a rotation about `u` preserves the perpendicular part of any translation, "
+        "and for `d` variations both sides give `t_nom + d·v`. The side matters once the nominal "
+        "poses are rotated (the 'rotation offset' rows).\n"
+    )
+    td = [("trackloop default", study)] + [(a.label, a.study) for a in alts]
+    cells = []
+    for label, st in td:
+        x = largest_converging_value(st, "T_d", PAPER_TD_CHECK_DEG)
+        cells.append(f"{label}: " + ("fails already at Td = 0" if x is None else f"{x:g} mm"))
+    f_td = 2 * math.sin(math.radians(PAPER_TD_CHECK_DEG) / 2)
+    td_pred = 0.8 / f_td**100 / _perp_norm(np.asarray(cfg.t_dir), np.asarray(cfg.n_axis))
+    add(
+        f"The paper's 'for Td > 40 mm no convergence within 100' at Nθ = {PAPER_TD_CHECK_DEG:g}°: "
+        "the largest `Td` up to which every value converges at that `Nθ` is: "
+        + "; ".join(cells)
+        + ". With no nominal offset the contraction law predicts "
+        f"{td_pred:.1f} mm, "
+        "which suggests that the paper's `Td` sweep started from a target equal to the start "
+        "pose.\n"
+    )
     if cfg.preset != "simulation":
         add(
             f"The paper's experimental N_MAX was {PAPER_EXPERIMENT_NMAX} with "
