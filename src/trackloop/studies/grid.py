@@ -76,12 +76,25 @@ def _apply(nominal: Array, P: Array, side: str) -> Array:
     return tf.compose(nominal, P) if side == "right" else tf.compose(P, nominal)
 
 
-def build_grid(cfg: StudyConfig, variations: tuple[Variation, ...] = VARIATIONS) -> Grid:
-    """All trials of ``cfg``: for each variation, each of its values against each ``N_theta``."""
+def build_grid(
+    cfg: StudyConfig,
+    variations: tuple[Variation, ...] = VARIATIONS,
+    T_base_tcp_nominal: Array | None = None,
+    T_tracker_target_nominal: Array | None = None,
+    T_tcp_tool: Array | None = None,
+) -> Grid:
+    """All trials of ``cfg``: for each variation, each of its values against each ``N_theta``.
+
+    The nominal start, target and the calibration ``X`` default to the paper's simulation
+    (``cfg.b0_nominal``, ``cfg.t_nominal``, ``X = I``); the digital twin passes its own.
+    """
     n_vals = cfg.n_theta_deg.values()
-    X_est_per_n = tf.inverse(calibration_error(cfg, n_vals))  # X* = N^-1 X, X = I (eq. 2, 8)
-    B0_nom = nominal_pose(cfg.b0_nominal)
-    T_nom = nominal_pose(cfg.t_nominal)
+    X = np.eye(4) if T_tcp_tool is None else T_tcp_tool
+    X_est_per_n = tf.compose(tf.inverse(calibration_error(cfg, n_vals)), X)  # X* = N^-1 X (eq. 2)
+    B0_nom = nominal_pose(cfg.b0_nominal) if T_base_tcp_nominal is None else T_base_tcp_nominal
+    T_nom = nominal_pose(cfg.t_nominal) if T_tracker_target_nominal is None else (
+        T_tracker_target_nominal
+    )
     parts: list[tuple[int, Array, Array, Array, Array]] = []
     for k, var in enumerate(VARIATIONS):
         if var not in variations:
