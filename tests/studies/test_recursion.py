@@ -59,7 +59,8 @@ def test_what_commutes_with_n_is_corrected_in_one_move(theta, phi, d, n_deg):
     R0 = rot(U, phi, d * U)
     res = run_loop(np.eye(4), R0, rot(U, n_deg))
     assert res.converged and res.iterations <= 1
-    assert res.final_mm < 1e-8
+    if res.iterations == 1:  # (0 when R_0 already meets both thresholds)
+        assert res.final_mm < 1e-8 and res.final_deg < 1e-6
 
 
 @given(st.floats(1.0, 59.0), st.lists(st.floats(-150, 150), min_size=3, max_size=3))

@@ -1,0 +1,779 @@
+"""Pose-pair files (CSV, JSON) and calibration files; the formats are in docs/calibration.md.
+
+Pose pairs: per sample ``j`` the robot TCP pose ``T_base_tcp`` (``B_j``), the tool DRF
+``T_tracker_tool`` (``M_j``) and the base DRF ``T_tracker_basedrf`` (``G_j``), mm.
+
+- CSV, one row per sample. Column prefixes ``tcp_`` (``T_base_tcp``), ``tool_``
+  (``T_tracker_tool``), ``basedrf_`` (``T_tracker_basedrf``); each pose either as
+  ``<p>_x_mm, <p>_y_mm, <p>_z_mm, <p>_qw, <p>_qx, <p>_qy, <p>_qz`` (unit quaternion,
+  scalar first) or as the 16 row-major matrix entries ``<p>_m00 ... <p>_m33``. An optional
+  ``sample`` column labels the rows; other columns are ignored; lines starting with ``#``
+  are comments.
+- JSON: ``{"format": "trackloop-pose-pairs", "version": 1, "units": "mm", "samples":
+  [{"label": ..., "T_base_tcp": 4x4, "T_tracker_tool": 4x4, "T_tracker_basedrf": 4x4}]}``.
+
+A bad file raises :class:`~trackloop.errors.InputError` naming the file, the line or sample,
+the field and what was expected. Writers never leave a half-written file: they write a
+temporary file in the same folder and ``os.replace`` it onto the target.
+
+>>> import tempfile, pathlib
+>>> import numpy as np
+>>> from trackloop.calibration.handeye import PoseSamples
+>>> from trackloop.geometry import transforms as tf
+>>> B = tf.pose_from_rotvec([[0, 0, 0], [0.3, 0, 0], [0, 0.3, 0]], [[0, 0, 0]] * 3)
+>>> samples = PoseSamples(B, B, np.eye(4))
+>>> with tempfile.TemporaryDirectory() as d:
+...     path = write_pose_pairs(pathlib.Path(d) / "pairs.csv", samples)
+...     back = read_pose_pairs(path)
+>>> back.n, bool(np.allclose(back.T_base_tcp, B, atol=1e-12))
+(3, True)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import re
+import stat
+import tempfile
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal, TypeAlias, get_args
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+import trackloop
+from trackloop.calibration.handeye import (
+    Calibration,
+    Loss,
+    MotionDiversity,
+    PoseSamples,
+    ResidualStats,
+    parse_method,
+)
+from trackloop.errors import InputError
+from trackloop.geometry import transforms as tf
+
+Array: TypeAlias = NDArray[np.float64]
+
+__all__ = [
+    "CALIBRATION_FORMAT",
+    "FORMAT_VERSION",
+    "POSE_PAIRS_FORMAT",
+    "CalibrationFile",
+    "CsvLayout",
+    "PoseFileFormat",
+    "calibration_to_json",
+    "read_calibration",
+    "read_pose_pairs",
+    "write_calibration",
+    "write_pose_pairs",
+]
+
+POSE_PAIRS_FORMAT = "trackloop-pose-pairs"
+CALIBRATION_FORMAT = "trackloop-calibration"
+#: Version of both file formats this module reads and writes.
+FORMAT_VERSION = 1
+
+PoseFileFormat: TypeAlias = Literal["csv", "json"]
+CsvLayout: TypeAlias = Literal["quaternion", "matrix"]
+
+#: CSV column prefix -> pose field.
+POSE_PREFIXES: dict[str, str] = {
+    "tcp": "T_base_tcp",
+    "tool": "T_tracker_tool",
+    "basedrf": "T_tracker_basedrf",
+}
+QUATERNION_SUFFIXES = ("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")
+MATRIX_SUFFIXES = tuple(f"m{r}{c}" for r in range(4) for c in range(4))
+
+#: A file's rotations are accepted this far from rigid and re-orthonormalised (6-decimal
+#: matrices are ~1e-6 off); a quaternion this far from unit norm is normalised.
+FILE_RIGID_ATOL = 1e-4
+QUATERNION_NORM_ATOL = 1e-3
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------------
+
+
+def _read_text(path: Path) -> str:
+    try:
+        with path.open(encoding="utf-8-sig", newline="") as fh:
+            return fh.read()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: expected a file, got a directory") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start})"
+        ) from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+
+
+def _atomic_write_text(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same folder + ``os.replace``.
+
+    A reader sees either the old file or the complete new one, never a partial write.
+    """
+    folder = path.parent if str(path.parent) else Path(".")
+    mode = 0o644
+    with contextlib.suppress(OSError):
+        mode = stat.S_IMODE(path.stat().st_mode)
+    try:
+        fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write ({exc.strerror})") from None
+    tmp = Path(tmp_name)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(exc, OSError):
+            raise InputError(f"{path}: cannot write ({exc.strerror})") from None
+        raise
+    return path
+
+
+def _float_text(x: float) -> str:
+    return repr(float(x))  # shortest text that reads back to the same float
+
+
+# An array of numbers as json.dumps(indent=2) lays it out: one element per line. Strings never
+# hold a raw newline, so this cannot match inside a label or a warning.
+_NUMBER_LIST = re.compile(r"\[\n\s+([-+0-9.eE]+(?:,\n\s+[-+0-9.eE]+)*)\n\s*\]")
+
+
+def _dumps(obj: Any) -> str:
+    """JSON with 2-space indents but each innermost list of numbers on one line."""
+    text = json.dumps(obj, indent=2, allow_nan=False, ensure_ascii=False)
+    return (
+        _NUMBER_LIST.sub(lambda m: "[" + ", ".join(re.split(r",\s+", m.group(1))) + "]", text)
+        + "\n"
+    )
+
+
+def _format_of(path: Path, fmt: str | None) -> PoseFileFormat:
+    if fmt is not None:
+        if fmt not in get_args(PoseFileFormat):
+            raise InputError(f"format: expected 'csv' or 'json', got {fmt!r}")
+        return fmt  # type: ignore[return-value]
+    suffix = path.suffix.lower()
+    if suffix == ".csv":
+        return "csv"
+    if suffix == ".json":
+        return "json"
+    raise InputError(
+        f"{path}: unknown pose-pair file format {suffix or '(no extension)'!r}; expected a .csv "
+        "or .json file (or pass format='csv' / 'json')"
+    )
+
+
+def _clean(T: Array) -> Array:
+    """``T`` re-orthonormalised, unless already rigid to round-off (so round trips are exact)."""
+    return T if float(tf.rigidity_error(T)) <= 1e-14 else tf.orthonormalize(T)
+
+
+def _quat_to_matrix(q_wxyz: Array) -> Array:
+    return np.asarray(
+        Rotation.from_quat([q_wxyz[1], q_wxyz[2], q_wxyz[3], q_wxyz[0]]).as_matrix(),
+        dtype=np.float64,
+    )
+
+
+def _matrix_to_quat(R: Array) -> Array:
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    q = np.array([w, x, y, z])
+    return q if w >= 0 else -q  # the same rotation; a stable sign makes diffs readable
+
+
+# ---------------------------------------------------------------------------------------------
+# Pose pairs: CSV
+# ---------------------------------------------------------------------------------------------
+
+
+def _pose_columns(header: list[str], prefix: str) -> tuple[CsvLayout, list[int]]:
+    index = {name: k for k, name in enumerate(header)}
+    quat = [f"{prefix}_{s}" for s in QUATERNION_SUFFIXES]
+    mat = [f"{prefix}_{s}" for s in MATRIX_SUFFIXES]
+    if all(c in index for c in quat):
+        return "quaternion", [index[c] for c in quat]
+    if all(c in index for c in mat):
+        return "matrix", [index[c] for c in mat]
+    have_q = [c for c in quat if c in index]
+    have_m = [c for c in mat if c in index]
+    if len(have_m) > len(have_q):
+        missing = [c for c in mat if c not in index]
+        raise InputError(
+            f"missing column(s) {', '.join(missing)} of {POSE_PREFIXES[prefix]} "
+            f"(matrix layout {prefix}_m00 ... {prefix}_m33)"
+        )
+    missing = [c for c in quat if c not in index]
+    raise InputError(
+        f"missing column(s) {', '.join(missing)} of {POSE_PREFIXES[prefix]}: expected "
+        f"{', '.join(quat)} (or the 16 matrix entries {prefix}_m00 ... {prefix}_m33)"
+    )
+
+
+def _read_csv(path: Path, text: str) -> PoseSamples:
+    reader = csv.reader(io.StringIO(text), skipinitialspace=True)
+    header: list[str] | None = None
+    header_line = 0
+    rows: list[tuple[int, list[str]]] = []
+    try:
+        for fields in reader:
+            if (
+                not fields
+                or all(not f.strip() for f in fields)
+                or fields[0].lstrip().startswith("#")
+            ):
+                continue
+            if header is None:
+                header, header_line = [f.strip() for f in fields], reader.line_num
+            else:
+                rows.append((reader.line_num, fields))
+    except csv.Error as exc:
+        raise InputError(f"{path}, line {reader.line_num}: not valid CSV ({exc})") from None
+    if header is None:
+        raise InputError(f"{path}: empty file; expected a header line and one row per sample")
+    dupes = sorted({c for c in header if header.count(c) > 1})
+    if dupes:
+        raise InputError(f"{path}, line {header_line}: duplicate column(s) {', '.join(dupes)}")
+    layouts: dict[str, tuple[CsvLayout, list[int]]] = {}
+    for prefix in POSE_PREFIXES:
+        try:
+            layouts[prefix] = _pose_columns(header, prefix)
+        except InputError as exc:
+            raise InputError(f"{path}, line {header_line} (header): {exc}") from None
+    if not rows:
+        raise InputError(f"{path}: no samples (a header but no data rows)")
+    label_col = header.index("sample") if "sample" in header else None
+    poses: dict[str, list[Array]] = {name: [] for name in POSE_PREFIXES.values()}
+    labels: list[str] = []
+    for j, (line, fields) in enumerate(rows):
+        if len(fields) != len(header):
+            raise InputError(
+                f"{path}, line {line}: expected {len(header)} fields (as in the header), got "
+                f"{len(fields)}"
+            )
+        label = fields[label_col].strip() if label_col is not None else str(j)
+        labels.append(label)
+        where = f"{path}, line {line} (sample {label!r})"
+        for prefix, (layout, cols) in layouts.items():
+            values = []
+            for k in cols:
+                raw = fields[k].strip()
+                try:
+                    v = float(raw)
+                except ValueError:
+                    got = repr(raw) if raw else "an empty field"
+                    raise InputError(
+                        f"{where}, column {header[k]}: expected a number, got {got}"
+                    ) from None
+                if not math.isfinite(v):
+                    raise InputError(
+                        f"{where}, column {header[k]}: expected a finite number, got {raw!r}"
+                    )
+                values.append(v)
+            name = POSE_PREFIXES[prefix]
+            poses[name].append(_pose_from_values(values, layout, f"{where}: {name}", prefix))
+    return PoseSamples(
+        np.stack(poses["T_base_tcp"]),
+        np.stack(poses["T_tracker_tool"]),
+        np.stack(poses["T_tracker_basedrf"]),
+        tuple(labels),
+    )
+
+
+def _pose_from_values(values: list[float], layout: CsvLayout, where: str, prefix: str) -> Array:
+    a = np.asarray(values, dtype=np.float64)
+    if layout == "quaternion":
+        q = a[3:]
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUATERNION_NORM_ATOL:
+            raise InputError(
+                f"{where}: expected a unit quaternion in {prefix}_qw, {prefix}_qx, {prefix}_qy, "
+                f"{prefix}_qz (scalar first), its norm is {norm:.6g}"
+            )
+        return tf.make_pose(_quat_to_matrix(q / norm), a[:3])
+    T = a.reshape(4, 4)
+    tf.check_rigid(T, name=f"{where} ({prefix}_m00 ... {prefix}_m33)", atol=FILE_RIGID_ATOL)
+    return _clean(T)
+
+
+def _write_csv(samples: PoseSamples, layout: CsvLayout) -> str:
+    header = ["sample"]
+    for prefix in POSE_PREFIXES:
+        sfx = QUATERNION_SUFFIXES if layout == "quaternion" else MATRIX_SUFFIXES
+        header += [f"{prefix}_{s}" for s in sfx]
+    out = io.StringIO()
+    out.write(
+        f"# {POSE_PAIRS_FORMAT} version {FORMAT_VERSION}; units mm; "
+        + (
+            "quaternions scalar first (w, x, y, z); "
+            if layout == "quaternion"
+            else "row-major 4x4 matrices; "
+        )
+        + "tcp_ = T_base_tcp, tool_ = T_tracker_tool, basedrf_ = T_tracker_basedrf\n"
+    )
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(header)
+    for j in range(samples.n):
+        row = [samples.labels[j]]
+        for name in POSE_PREFIXES.values():
+            T = np.asarray(getattr(samples, name)[j])
+            if layout == "quaternion":
+                vals = [*T[:3, 3], *_matrix_to_quat(T[:3, :3])]
+            else:
+                vals = list(T.ravel())
+            row += [_float_text(v) for v in vals]
+        w.writerow(row)
+    return out.getvalue()
+
+
+# ---------------------------------------------------------------------------------------------
+# Pose pairs: JSON
+# ---------------------------------------------------------------------------------------------
+
+
+def _load_json(path: Path, text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(
+            f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
+        ) from None
+    except RecursionError:
+        raise InputError(f"{path}: not valid JSON (nested too deeply)") from None
+
+
+def _check_header(path: Path, doc: Any, expected_format: str) -> None:
+    if not isinstance(doc, dict):
+        raise InputError(
+            f'{path}: expected a JSON object with "format": "{expected_format}", got a '
+            f"{type(doc).__name__}"
+        )
+    fmt = doc.get("format")
+    if fmt != expected_format:
+        hint = ""
+        if fmt in (POSE_PAIRS_FORMAT, CALIBRATION_FORMAT):
+            hint = f" (this is a {fmt} file)"
+        got = "nothing" if "format" not in doc else repr(fmt)
+        raise InputError(f'{path}: expected "format": "{expected_format}", got {got}{hint}')
+    version = doc.get("version")
+    if isinstance(version, bool) or version != FORMAT_VERSION:
+        raise InputError(
+            f"{path}: unsupported version {version!r} of {expected_format} (this trackloop "
+            f"reads version {FORMAT_VERSION})"
+        )
+    units = doc.get("units")
+    if units != "mm":
+        raise InputError(
+            f'{path}: units: expected "mm", got {units!r} (lengths must be millimetres)'
+        )
+
+
+def _matrix_from_json(value: Any, where: str) -> Array:
+    if not (
+        isinstance(value, list)
+        and len(value) == 4
+        and all(isinstance(r, list) and len(r) == 4 for r in value)
+    ):
+        raise InputError(
+            f"{where}: expected a 4x4 array (4 rows of 4 numbers), got {_shape(value)}"
+        )
+    for r, row in enumerate(value):
+        for c, x in enumerate(row):
+            if isinstance(x, bool) or not isinstance(x, int | float):
+                raise InputError(f"{where}: expected numbers, got {x!r} at [{r}][{c}]")
+            if not math.isfinite(x):
+                raise InputError(f"{where}: expected finite numbers, got {x!r} at [{r}][{c}]")
+    T = np.asarray(value, dtype=np.float64)
+    tf.check_rigid(T, name=where, atol=FILE_RIGID_ATOL)
+    return _clean(T)
+
+
+def _dims(value: Any) -> tuple[int, ...] | None:
+    """Shape of a regular nested list (numbers at the leaves count as ``()``), else None."""
+    if not isinstance(value, list):
+        return ()
+    inner = {_dims(v) for v in value}
+    if not inner:
+        return (0,)
+    first = inner.pop()
+    if inner or first is None:
+        return None
+    return (len(value), *first)
+
+
+def _shape(value: Any) -> str:
+    if value is None:
+        return "null"
+    if not isinstance(value, list):
+        return f"a {type(value).__name__}"
+    dims = _dims(value)
+    if dims is None:
+        return f"a ragged list of {len(value)} items"
+    return f"shape ({', '.join(map(str, dims))})" if len(dims) > 1 else f"a list of {dims[0]}"
+
+
+_SAMPLE_KEYS = ("T_base_tcp", "T_tracker_tool", "T_tracker_basedrf")
+
+
+def _read_json_pairs(path: Path, text: str) -> PoseSamples:
+    doc = _load_json(path, text)
+    _check_header(path, doc, POSE_PAIRS_FORMAT)
+    samples = doc.get("samples")
+    if not isinstance(samples, list):
+        raise InputError(f"{path}: samples: expected a list of samples, got {_shape(samples)}")
+    if not samples:
+        raise InputError(f'{path}: no samples ("samples" is empty)')
+    poses: dict[str, list[Array]] = {k: [] for k in _SAMPLE_KEYS}
+    labels: list[str] = []
+    for j, s in enumerate(samples):
+        where = f"{path}, samples[{j}]"
+        if not isinstance(s, dict):
+            raise InputError(f"{where}: expected an object with {', '.join(_SAMPLE_KEYS)}")
+        unknown = sorted(set(s) - {*_SAMPLE_KEYS, "label"})
+        if unknown:
+            raise InputError(
+                f"{where}: unknown key(s) {', '.join(unknown)}; expected "
+                f"{', '.join(_SAMPLE_KEYS)} and optionally label"
+            )
+        label = s.get("label", str(j))
+        if isinstance(label, bool) or not isinstance(label, str | int):
+            raise InputError(f"{where}: label: expected a string, got {label!r}")
+        labels.append(str(label))
+        for key in _SAMPLE_KEYS:
+            if key not in s:
+                raise InputError(f"{where} (label {str(label)!r}): missing {key}")
+            poses[key].append(_matrix_from_json(s[key], f"{where}: {key}"))
+    return PoseSamples(
+        np.stack(poses["T_base_tcp"]),
+        np.stack(poses["T_tracker_tool"]),
+        np.stack(poses["T_tracker_basedrf"]),
+        tuple(labels),
+    )
+
+
+def _matrix_json(T: Array) -> list[list[float]]:
+    return [[float(x) for x in row] for row in np.asarray(T, dtype=np.float64)]
+
+
+def _write_json_pairs(samples: PoseSamples) -> str:
+    doc = {
+        "format": POSE_PAIRS_FORMAT,
+        "version": FORMAT_VERSION,
+        "units": "mm",
+        "samples": [
+            {
+                "label": samples.labels[j],
+                **{k: _matrix_json(getattr(samples, k)[j]) for k in _SAMPLE_KEYS},
+            }
+            for j in range(samples.n)
+        ],
+    }
+    return _dumps(doc)
+
+
+# ---------------------------------------------------------------------------------------------
+# Pose pairs: public
+# ---------------------------------------------------------------------------------------------
+
+
+def read_pose_pairs(path: str | os.PathLike[str], *, format: str | None = None) -> PoseSamples:
+    """Read pose samples from a CSV or JSON pose-pair file.
+
+    Parameters
+    ----------
+    path
+        The file; its extension (``.csv``, ``.json``) picks the format unless ``format``.
+    format : {"csv", "json"}, optional
+
+    Returns
+    -------
+    PoseSamples
+        ``n`` samples with their labels; rotations re-orthonormalised. The sample count and
+        motion diversity are checked by :func:`~trackloop.calibration.calibrate`, not here.
+
+    Raises
+    ------
+    InputError
+        The file is missing or unreadable, of an unknown format, lacks a column or key, holds
+        a non-number, NaN, a matrix of the wrong shape or a non-rigid pose, or has no samples;
+        the message names the file, the line or sample, the field and what was expected.
+    """
+    p = Path(path)
+    fmt = _format_of(p, format)
+    text = _read_text(p)
+    if fmt == "csv":
+        return _read_csv(p, text)
+    return _read_json_pairs(p, text)
+
+
+def write_pose_pairs(
+    path: str | os.PathLike[str],
+    samples: PoseSamples,
+    *,
+    format: str | None = None,
+    csv_layout: CsvLayout = "quaternion",
+) -> Path:
+    """Write pose samples as CSV (``csv_layout`` quaternion or matrix) or JSON; atomic.
+
+    Floats are written in their shortest round-trip form, so JSON and the CSV matrix layout
+    read back bit for bit; the quaternion layout to about 1e-16.
+    """
+    p = Path(path)
+    fmt = _format_of(p, format)
+    if csv_layout not in get_args(CsvLayout):
+        raise InputError(f"csv_layout: expected 'quaternion' or 'matrix', got {csv_layout!r}")
+    text = _write_csv(samples, csv_layout) if fmt == "csv" else _write_json_pairs(samples)
+    return _atomic_write_text(p, text)
+
+
+# ---------------------------------------------------------------------------------------------
+# Calibration files
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationFile:
+    """A calibration read back from its file, with its provenance."""
+
+    calibration: Calibration
+    trackloop_version: str
+    created: str
+    source: str | None
+
+
+def _stats_json(s: ResidualStats) -> dict[str, Any]:
+    return {"rms": s.rms, "median": s.median, "max": s.max, "per_sample": list(s.per_sample)}
+
+
+def calibration_to_json(
+    calibration: Calibration, *, source: str | None = None, created: str | None = None
+) -> dict[str, Any]:
+    """The JSON document :func:`write_calibration` writes (a dict of JSON types)."""
+    c = calibration
+    d = c.diversity
+    return {
+        "format": CALIBRATION_FORMAT,
+        "version": FORMAT_VERSION,
+        "units": "mm",
+        "T_tcp_tool": _matrix_json(c.T_tcp_tool),
+        "T_basedrf_base": _matrix_json(c.T_basedrf_base),
+        "method": c.method.value,
+        "refined": c.refined,
+        "n_samples": c.n_samples,
+        "residuals": {
+            "sample_labels": list(c.sample_labels),
+            "translation_mm": _stats_json(c.residual_mm),
+            "rotation_deg": _stats_json(c.residual_deg),
+            "closed_form_rms_mm": c.closed_form_rms_mm,
+            "closed_form_rms_deg": c.closed_form_rms_deg,
+        },
+        "refinement": {
+            "rotation_weight_mm_per_rad": c.rotation_weight_mm_per_rad,
+            "loss": c.loss,
+            "loss_scale_mm": c.loss_scale_mm,
+        },
+        "diversity": {
+            "n_pairs": d.n_pairs,
+            "max_rotation_deg": d.max_rotation_deg,
+            "n_informative_pairs": d.n_informative_pairs,
+            "axis_separation_deg": d.axis_separation_deg,
+            "max_angle_mismatch_deg": d.max_angle_mismatch_deg,
+            "mismatch_samples": list(d.mismatch_samples),
+            "min_rotation_deg": d.min_rotation_deg,
+        },
+        "warnings": list(c.warnings),
+        "trackloop_version": trackloop.__version__,
+        "created": created or datetime.now(UTC).isoformat(timespec="seconds"),
+        "source": None if source is None else str(source),
+    }
+
+
+def write_calibration(
+    path: str | os.PathLike[str],
+    calibration: Calibration,
+    *,
+    source: str | os.PathLike[str] | None = None,
+    created: str | None = None,
+) -> Path:
+    """Write ``calibration`` as a ``trackloop-calibration`` JSON file, atomically.
+
+    ``source`` (the pose-pair file it came from) and ``created`` (ISO 8601; default now, UTC)
+    are recorded with the version of trackloop.
+    """
+    doc = calibration_to_json(
+        calibration, source=None if source is None else str(source), created=created
+    )
+    return _atomic_write_text(Path(path), _dumps(doc))
+
+
+class _Fields:
+    """Typed, required look-ups in a JSON object; errors name the file and the key path."""
+
+    def __init__(self, path: Path, obj: Any, where: str) -> None:
+        self.path, self.where = path, where
+        if not isinstance(obj, dict):
+            raise InputError(
+                f"{path}: {where or 'document'}: expected an object, got {_shape(obj)}"
+            )
+        self.obj: dict[str, Any] = obj
+
+    def _key(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def get(self, key: str) -> Any:
+        if key not in self.obj:
+            raise InputError(f"{self.path}: missing {self._key(key)}")
+        return self.obj[key]
+
+    def number(self, key: str) -> float:
+        v = self.get(key)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise InputError(f"{self.path}: {self._key(key)}: expected a finite number, got {v!r}")
+        return float(v)
+
+    def integer(self, key: str) -> int:
+        v = self.get(key)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise InputError(f"{self.path}: {self._key(key)}: expected a whole number, got {v!r}")
+        return v
+
+    def string(self, key: str, *, nullable: bool = False) -> str | None:
+        v = self.get(key)
+        if v is None and nullable:
+            return None
+        if not isinstance(v, str):
+            raise InputError(f"{self.path}: {self._key(key)}: expected a string, got {v!r}")
+        return v
+
+    def boolean(self, key: str) -> bool:
+        v = self.get(key)
+        if not isinstance(v, bool):
+            raise InputError(f"{self.path}: {self._key(key)}: expected true or false, got {v!r}")
+        return v
+
+    def numbers(self, key: str, n: int) -> tuple[float, ...]:
+        v = self.get(key)
+        ok = isinstance(v, list) and all(
+            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v
+        )
+        if not ok or len(v) != n:
+            raise InputError(
+                f"{self.path}: {self._key(key)}: expected a list of {n} finite numbers (one per "
+                f"sample), got {_shape(v)}"
+            )
+        return tuple(float(x) for x in v)
+
+    def strings(self, key: str) -> tuple[str, ...]:
+        v = self.get(key)
+        if not (isinstance(v, list) and all(isinstance(x, str) for x in v)):
+            raise InputError(f"{self.path}: {self._key(key)}: expected a list of strings")
+        return tuple(v)
+
+    def sub(self, key: str) -> _Fields:
+        return _Fields(self.path, self.get(key), self._key(key))
+
+
+def _stats_from(f: _Fields, n: int) -> ResidualStats:
+    return ResidualStats(
+        per_sample=f.numbers("per_sample", n),
+        rms=f.number("rms"),
+        median=f.number("median"),
+        max=f.number("max"),
+    )
+
+
+def read_calibration(path: str | os.PathLike[str]) -> CalibrationFile:
+    """Read a ``trackloop-calibration`` JSON file written by :func:`write_calibration`.
+
+    Every key :func:`write_calibration` writes is required (no silent defaults).
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file, not JSON, another format or version, a missing key or a
+        value of the wrong type, a non-rigid ``T_tcp_tool`` / ``T_basedrf_base``.
+    """
+    p = Path(path)
+    doc = _load_json(p, _read_text(p))
+    _check_header(p, doc, CALIBRATION_FORMAT)
+    top = _Fields(p, doc, "")
+    X = _matrix_from_json(top.get("T_tcp_tool"), f"{p}: T_tcp_tool")
+    Y = _matrix_from_json(top.get("T_basedrf_base"), f"{p}: T_basedrf_base")
+    try:
+        method = parse_method(top.string("method") or "")
+    except InputError as exc:
+        raise InputError(f"{p}: {exc}") from None
+    n = top.integer("n_samples")
+    res = top.sub("residuals")
+    labels = res.strings("sample_labels")
+    if len(labels) != n:
+        raise InputError(
+            f"{p}: residuals.sample_labels: expected {n} labels (n_samples), got {len(labels)}"
+        )
+    ref = top.sub("refinement")
+    loss = ref.string("loss")
+    if loss not in get_args(Loss):
+        raise InputError(
+            f"{p}: refinement.loss: expected one of {', '.join(get_args(Loss))}, got {loss!r}"
+        )
+    div = top.sub("diversity")
+    mismatch = div.get("mismatch_samples")
+    if not (
+        isinstance(mismatch, list)
+        and len(mismatch) == 2
+        and all(isinstance(k, int) and not isinstance(k, bool) for k in mismatch)
+    ):
+        raise InputError(f"{p}: diversity.mismatch_samples: expected two sample indices")
+    diversity = MotionDiversity(
+        n_pairs=div.integer("n_pairs"),
+        max_rotation_deg=div.number("max_rotation_deg"),
+        n_informative_pairs=div.integer("n_informative_pairs"),
+        axis_separation_deg=div.number("axis_separation_deg"),
+        max_angle_mismatch_deg=div.number("max_angle_mismatch_deg"),
+        mismatch_samples=(mismatch[0], mismatch[1]),
+        min_rotation_deg=div.number("min_rotation_deg"),
+    )
+    calibration = Calibration(
+        T_tcp_tool=X,
+        T_basedrf_base=Y,
+        method=method,
+        refined=top.boolean("refined"),
+        n_samples=n,
+        sample_labels=labels,
+        residual_mm=_stats_from(res.sub("translation_mm"), n),
+        residual_deg=_stats_from(res.sub("rotation_deg"), n),
+        closed_form_rms_mm=res.number("closed_form_rms_mm"),
+        closed_form_rms_deg=res.number("closed_form_rms_deg"),
+        warnings=top.strings("warnings"),
+        diversity=diversity,
+        rotation_weight_mm_per_rad=ref.number("rotation_weight_mm_per_rad"),
+        loss=loss,  # type: ignore[arg-type]
+        loss_scale_mm=ref.number("loss_scale_mm"),
+    )
+    return CalibrationFile(
+        calibration=calibration,
+        trackloop_version=top.string("trackloop_version") or "",
+        created=top.string("created") or "",
+        source=top.string("source", nullable=True),
+    )
