@@ -180,10 +180,15 @@ def test_reproduce_writes_figures_and_report(experiment_report):
 
 
 def test_bench_json(capsys):
-    code, out, _ = run_cli(["bench", "--json", "--baseline-trials", "20", "--repeat", "1"], capsys)
+    code, out, _ = run_cli(["bench", "--json", "--baseline-trials", "20", "--repeat", "1",
+                            "--twin-repetitions", "1", "--twin-baseline-trials", "3"], capsys)
     res = json.loads(out)
     assert code == 0
+    twin = res.pop("twin")
     assert set(res) == {"trials", "engine_s", "baseline_trials", "baseline_s", "speedup"}
+    assert twin["baseline_trials"] == 3 and twin["batched_trials"] == 308
+    assert twin["speedup"] == pytest.approx(
+        twin["batched_iterations_per_s"] / twin["baseline_iterations_per_s"])
     assert res["trials"] == 102_184 and res["baseline_trials"] == 20
     assert res["speedup"] == pytest.approx(
         (res["baseline_s"] / 20) / (res["engine_s"] / res["trials"])

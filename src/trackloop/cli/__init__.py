@@ -18,7 +18,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from trackloop.cli import bench, reproduce, simulate
+    from trackloop.cli import bench, calibrate, reproduce, simulate
 
     parser = _Parser(
         prog="trackloop",
@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"trackloop {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for module in (simulate, reproduce, bench):
+    for module in (simulate, reproduce, bench, calibrate):
         module.register(sub)
     return parser
 

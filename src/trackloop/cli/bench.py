@@ -28,15 +28,29 @@ def register(sub: Any) -> None:
         help="engine runs; the median is reported (default 3)",
     )
     p.add_argument("--seed", type=_args.count, default=0, help="seed of the baseline's sample")
+    p.add_argument(
+        "--twin-repetitions",
+        type=_args.count,
+        default=3,
+        help="repetitions of the lab grid for the batched twin (default 3)",
+    )
+    p.add_argument(
+        "--twin-baseline-trials",
+        type=_args.count,
+        default=30,
+        help="trials of the per-trial Pinocchio twin loop (default 30; 0 skips the twin entry)",
+    )
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from trackloop.errors import InputError
-    from trackloop.studies.bench import bench_engine
+    from trackloop.studies.bench import bench_engine, bench_twin
 
     if args.repeat < 1 or args.baseline_trials < 1:
         raise InputError("--repeat and --baseline-trials: expected whole numbers >= 1")
+    if args.twin_baseline_trials > 0 and args.twin_repetitions < 1:
+        raise InputError("--twin-repetitions: expected a whole number >= 1")
     t0 = time.perf_counter()
 
     def note(msg: str) -> None:
@@ -44,19 +58,32 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {msg} ...", file=sys.stderr)
 
     res = bench_engine(args.baseline_trials, args.repeat, args.seed, progress=note)
+    twin = None
+    if args.twin_baseline_trials > 0:
+        twin = bench_twin(args.twin_repetitions, args.twin_baseline_trials, args.seed, note)
     if args.json:
-        out = {
-            k: res[k] for k in ("trials", "engine_s", "baseline_trials", "baseline_s", "speedup")
-        }
+        keys = ("trials", "engine_s", "baseline_trials", "baseline_s", "speedup")
+        out: dict[str, Any] = {k: res[k] for k in keys}
+        if twin is not None:
+            out["twin"] = twin
         print(json.dumps(out))
         return 0
     print(f"trackloop {__version__} bench")
     print(
-        f"  engine:   {res['trials']:,} trials in {res['engine_s']:.3f} s "
+        f"  engine: {res['trials']:,} trials in {res['engine_s']:.3f} s "
         f"(median of {len(res['engine_runs_s'])})"
     )
     print(f"  per-trial loop: {res['baseline_trials']:,} trials in {res['baseline_s']:.2f} s")
-    print(
-        f"  speedup per trial: {res['speedup']:.0f}x   (elapsed {time.perf_counter() - t0:.1f} s)"
-    )
+    print(f"  speedup per trial: {res['speedup']:.0f}x")
+    if twin is not None:
+        print(
+            f"  twin, batched: {twin['batched_moves']:,} targeting iterations in "
+            f"{twin['batched_s']:.2f} s = {twin['batched_iterations_per_s']:,.0f} /s"
+        )
+        print(
+            f"  twin, per-trial Pinocchio loop: {twin['baseline_moves']:,} in "
+            f"{twin['baseline_s']:.2f} s = {twin['baseline_iterations_per_s']:,.0f} /s"
+        )
+        print(f"  twin speedup: {twin['speedup']:.0f}x")
+    print(f"elapsed {time.perf_counter() - t0:.1f} s")
     return 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -19,7 +20,7 @@ from trackloop.studies.config import preset
 from trackloop.studies.engine import run_batch
 from trackloop.studies.grid import Grid, build_grid
 from trackloop.targeting.loop import LoopResult, TargetingLoop
-from trackloop.targeting.stopping import StopRule
+from trackloop.targeting.stopping import Decision, StopRule
 
 
 def per_trial(grid: Grid, rows: np.ndarray, rule: StopRule, gain: float = 1.0) -> list[LoopResult]:
@@ -67,4 +68,135 @@ def bench_engine(
         "speedup": speedup,
         "engine_runs_s": times,
         "seed": seed,
+    }
+
+
+class PinocchioTwinRobot:
+    """The per-trial baseline of the twin: the same controller behaviour as
+    :class:`~trackloop.models.robot_twin.TwinRobot` (nominal IK from the current joints, same
+    method and tolerances, true FK for where the arm ends), with Pinocchio doing every forward
+    kinematics and Jacobian. Used by the benchmark only."""
+
+    def __init__(self, nominal: Any, true_robot: Any, q_start: np.ndarray) -> None:
+        import pinocchio as pin
+
+        from trackloop.models import kinematics as kin
+
+        self._pin = pin
+        self._kin = kin
+        self.nominal_model = kin.to_pinocchio(nominal)
+        self.nominal_data = self.nominal_model.createData()
+        self.true_model = kin.to_pinocchio(true_robot)
+        self.true_data = self.true_model.createData()
+        self.q = np.array(q_start, dtype=np.float64)
+        self.moves = 0
+
+    def _fk(self, model: Any, data: Any) -> np.ndarray:
+        pin = self._pin
+        pin.forwardKinematics(model, data, self.q)
+        fid = model.getFrameId(self._kin.PIN_TCP_FRAME)
+        pin.updateFramePlacement(model, data, fid)
+        T = np.array(data.oMf[fid].homogeneous)
+        T[:3, 3] *= 1000.0
+        return T
+
+    def pose(self) -> np.ndarray:
+        return self._fk(self.nominal_model, self.nominal_data)
+
+    def true_pose(self) -> np.ndarray:
+        return self._fk(self.true_model, self.true_data)
+
+    def move(self, T_base_tcp: np.ndarray) -> None:
+        from trackloop.errors import Unreachable
+
+        q, ok, status = self._kin.ik_single_pinocchio(
+            self.nominal_model, self.nominal_data, T_base_tcp, self.q
+        )
+        if not ok:
+            raise Unreachable(f"IK {status.label}")
+        self.q = q
+        self.moves += 1
+
+
+def _true_tool_pose(scene: Any, robot: PinocchioTwinRobot) -> np.ndarray:
+    return np.asarray(scene.true_T_tracker_tool(robot.true_pose()))
+
+
+def bench_twin(
+    repetitions: int = 3,
+    baseline_trials: int = 30,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Targeting iterations (moves) per second: the batched twin on the lab grid against a
+    per-trial loop (``TargetingLoop`` + Pinocchio twin robot + ``TwinTracker``) on a uniform
+    sample of the same trials. Both without repeatability noise, same frames (1) and tracker."""
+    from trackloop.errors import Unreachable
+    from trackloop.models import tracker as trk
+    from trackloop.models.lab import build_scene
+    from trackloop.studies.lab import LabConfig, true_arms
+    from trackloop.studies.lab_engine import run_twin_batch
+
+    cfg = LabConfig(repetitions=repetitions, seed=seed)
+    scene = build_scene(cfg.layout)
+    arm = true_arms(scene, cfg)[0]
+    g = build_grid(
+        cfg.study,
+        T_base_tcp_nominal=scene.T_base_tcp_home,
+        T_tracker_target_nominal=scene.T_tracker_target,
+        T_tcp_tool=scene.T_tcp_tool,
+    )
+    rows = np.tile(np.arange(g.n), repetitions)
+    dh = np.broadcast_to(arm.dh, (rows.size, *arm.dh.shape))
+    tool = np.broadcast_to(arm.T_flange_tcp, (rows.size, 4, 4))
+    if progress:
+        progress(f"batched twin on {rows.size} trials")
+    t0 = time.perf_counter()
+    res = run_twin_batch(
+        scene,
+        dh,
+        tool,
+        g.T_base_tcp0[rows],
+        g.T_tracker_target[rows],
+        g.T_tcp_tool_est[rows],
+        np.random.default_rng(seed),
+        cfg.study.rule,
+        frames=cfg.frames,
+    )
+    batched_s = time.perf_counter() - t0
+    sample = np.random.default_rng(seed).choice(g.n, size=min(baseline_trials, g.n), replace=False)
+    if progress:
+        progress(f"per-trial Pinocchio loop on {sample.size} trials")
+    moves = 0
+    t0 = time.perf_counter()
+    for i in sample:
+        robot = PinocchioTwinRobot(scene.robot, arm, scene.q_home)
+        try:
+            robot.move(g.T_base_tcp0[i])
+        except Unreachable:  # an unreachable start: no trial, as in the batched run
+            continue
+        robot.moves = 0
+        tracker = trk.TwinTracker(
+            scene.tracker,
+            scene.tool_drf,
+            partial(_true_tool_pose, scene, robot),
+            np.random.default_rng([seed, int(i)]),
+            frames=cfg.frames,
+        )
+        TargetingLoop(g.T_tcp_tool_est[i], cfg.study.rule).run(
+            robot, tracker, g.T_tracker_target[i]
+        )
+        moves += robot.moves + 1  # + the move to B0, as the batched count includes it
+    baseline_s = time.perf_counter() - t0
+    batched_moves = res.moves_total + int(np.count_nonzero(res.stop != Decision.UNREACHABLE))
+    return {
+        "batched_trials": int(rows.size),
+        "batched_moves": batched_moves,
+        "batched_s": batched_s,
+        "batched_iterations_per_s": batched_moves / batched_s,
+        "baseline_trials": int(sample.size),
+        "baseline_moves": moves,
+        "baseline_s": baseline_s,
+        "baseline_iterations_per_s": moves / baseline_s,
+        "speedup": (batched_moves / batched_s) / (moves / baseline_s),
     }
