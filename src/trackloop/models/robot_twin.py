@@ -210,14 +210,23 @@ def sample_true_robot(
     return nominal.with_dh(dh[0], name=f"{nominal.name}-true").with_tool(T_ft[0])
 
 
-def _repeatability(
+def repeatability_errors(
     rng: np.random.Generator, n: int, sigma_mm: float, sigma_deg: float
-) -> Array | None:
-    if sigma_mm == 0.0 and sigma_deg == 0.0:
-        return None
+) -> Array:
+    """``n`` repeatability errors (n, 4, 4) in the TCP frame: Gaussian rotation vector
+    (``sigma_deg`` per axis) and translation (``sigma_mm`` per axis)."""
     rv = rng.normal(0.0, math.radians(sigma_deg), size=(n, 3))
     t = rng.normal(0.0, sigma_mm, size=(n, 3))
     return tf.pose_from_rotvec(rv, t)
+
+
+def _repeatability(
+    rng: np.random.Generator, n: int, sigma_mm: float, sigma_deg: float
+) -> Array | None:
+    """:func:`repeatability_errors`, or ``None`` (no draw) for a perfectly repeatable arm."""
+    if sigma_mm == 0.0 and sigma_deg == 0.0:
+        return None
+    return repeatability_errors(rng, n, sigma_mm, sigma_deg)
 
 
 def _check_sigma(value: float, name: str) -> float:

@@ -34,7 +34,7 @@ from trackloop.models import tracker as trk
 from trackloop.models.lab import LabLayout, LabScene, build_scene
 from trackloop.studies.config import UNITS, VARIATIONS, StudyConfig, Variation, preset
 from trackloop.studies.grid import Grid, build_grid
-from trackloop.studies.lab_engine import TwinBatchResult, random_small_poses, run_twin_batch
+from trackloop.studies.lab_engine import TwinBatchResult, run_twin_batch
 from trackloop.studies.metrics import VariationMetrics, variation_metrics
 from trackloop.targeting.stopping import Decision
 
@@ -114,9 +114,8 @@ def simulate_calibration_samples(
         q = scene.q_home + rng.uniform(-1, 1, size=(m, robot.n_joints)) * np.radians(spread_deg)
         q = np.clip(q, robot.q_lower_rad, robot.q_upper_rad)
         B = kin.fk(robot, q)
-        B_true = tf.compose(
-            kin.fk(true_robot, q), random_small_poses(rng, m, repeat_sigma_mm, repeat_sigma_deg)
-        )
+        scatter = twin.repeatability_errors(rng, m, repeat_sigma_mm, repeat_sigma_deg)
+        B_true = tf.compose(kin.fk(true_robot, q), scatter)
         M = trk.measure(
             scene.tracker, scene.tool_drf, scene.true_T_tracker_tool(B_true), rng, frames
         )

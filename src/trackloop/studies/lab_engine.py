@@ -18,9 +18,9 @@ from numpy.typing import NDArray
 
 from trackloop.geometry import algebra
 from trackloop.geometry import transforms as tf
-from trackloop.models import kinematics as kin
 from trackloop.models import tracker as trk
 from trackloop.models.lab import LabScene
+from trackloop.models.robot_twin import TwinRobotBatch
 from trackloop.targeting import law
 from trackloop.targeting.stopping import Decision, StopRule
 
@@ -43,16 +43,6 @@ class TwinBatchResult:
     @property
     def converged(self) -> NDArray[np.bool_]:
         return np.asarray(self.stop == Decision.CONVERGED)
-
-
-def random_small_poses(
-    rng: np.random.Generator, n: int, sigma_mm: float, sigma_deg: float
-) -> Array:
-    """``n`` rigid perturbations: Gaussian rotation vector (``sigma_deg`` per axis) and
-    translation (``sigma_mm`` per axis), shape (n, 4, 4)."""
-    rv = rng.normal(scale=np.radians(sigma_deg), size=(n, 3))
-    t = rng.normal(scale=sigma_mm, size=(n, 3))
-    return tf.pose_from_rotvec(rv, t)
 
 
 def run_twin_batch(
@@ -99,64 +89,56 @@ def run_twin_batch(
     fin_mm, fin_deg = np.full(n, np.nan), np.full(n, np.nan)
     true_mm, true_deg = np.full(n, np.nan), np.full(n, np.nan)
 
-    q_home = np.broadcast_to(scene.q_home, (n, robot.n_joints))
-    ik0 = kin.ik_batch(robot, T_base_tcp0, q_home)
-    stop[~ik0.ok] = Decision.UNREACHABLE
-    active = np.flatnonzero(ik0.ok)
-    q = ik0.q[active]
-    B = np.array(T_base_tcp0[active])
-    Tg = T_tracker_target[active]
-    Xe = T_tcp_tool_est[active]
-    dh = true_dh[active]
-    tool = (np.broadcast_to(robot.T_flange_tcp, (n, 4, 4)) if true_tool is None else true_tool)[
-        active
-    ]
-    rep = random_small_poses(rng, active.size, repeat_sigma_mm, repeat_sigma_deg)
-    initial_mm = np.zeros(active.size)
+    arms = TwinRobotBatch(
+        robot,
+        true_dh,
+        np.broadcast_to(scene.q_home, (n, robot.n_joints)),
+        rng,
+        true_T_flange_tcp=true_tool,
+        repeat_sigma_mm=repeat_sigma_mm,
+        repeat_sigma_deg=repeat_sigma_deg,
+    )
+    command = np.array(T_base_tcp0, dtype=np.float64)  # what each controller was last sent
+    T_true, ok = arms.command(command)  # home -> B0 through the nominal IK
+    stop[~ok] = Decision.UNREACHABLE
+    active = np.flatnonzero(ok)
+    initial_mm = np.zeros(0)
     moves = 0
     moves_total = 0
     while active.size:
-        B_true = tf.compose(kin.fk_dh(dh, tool, q), rep)
-        M_true = scene.true_T_tracker_tool(B_true)
+        M_true = scene.true_T_tracker_tool(T_true[active])
         meas = trk.measure(scene.tracker, scene.tool_drf, M_true, rng, frames)
         M = np.where(meas.valid[:, None, None], meas.T_tracker_drf, np.eye(4))
+        Tg = T_tracker_target[active]
         R = law.residual(M, Tg, alg)  # eq. 2
         mm, rad = tf.translation_norm(R), tf.rotation_angle(R)
         if moves == 0:
             initial_mm = mm
         code = rule.decide(mm, rad, initial_mm, moves)
         code[~meas.valid] = Decision.NO_MEASUREMENT
-        R_true = law.residual(M_true, Tg, alg)
         done = code != Decision.MOVE
-        C = law.correction(Xe[~done], R[~done], gain, alg)  # eq. 5
-        B_next = law.next_command(B[~done], C, alg)  # eq. 6
-        ik = kin.ik_batch(robot, B_next, q[~done]) if B_next.shape[0] else None
         still = np.flatnonzero(~done)
-        refused = np.zeros(active.size, dtype=bool)
-        if ik is not None:
-            refused[still[~ik.ok]] = True
-        code[refused] = Decision.UNREACHABLE
-        finished = done | refused
+        C = law.correction(T_tcp_tool_est[active[still]], R[still], gain, alg)  # eq. 5
+        command[active[still]] = law.next_command(command[active[still]], C, alg)  # eq. 6
+        mask = np.zeros(n, dtype=bool)
+        mask[active[still]] = True
+        if still.size:
+            T_true, ok = arms.command(command, mask)  # refused before moving if IK fails
+            code[still[~ok[active[still]]]] = Decision.UNREACHABLE
+        finished = code != Decision.MOVE
         ids = active[finished]
+        seen = code[finished] != Decision.NO_MEASUREMENT
         stop[ids] = code[finished]
         iters[ids] = moves
-        fin_mm[ids] = np.where(code[finished] == Decision.NO_MEASUREMENT, np.nan, mm[finished])
-        fin_deg[ids] = np.where(
-            code[finished] == Decision.NO_MEASUREMENT, np.nan, np.degrees(rad[finished])
-        )
-        true_mm[ids] = tf.translation_norm(R_true[finished])
-        true_deg[ids] = tf.rotation_angle_deg(R_true[finished])
+        fin_mm[ids] = np.where(seen, mm[finished], np.nan)
+        fin_deg[ids] = np.where(seen, np.degrees(rad[finished]), np.nan)
+        R_true = law.residual(M_true[finished], Tg[finished], alg)
+        true_mm[ids] = tf.translation_norm(R_true)
+        true_deg[ids] = tf.rotation_angle_deg(R_true)
         if progress is not None:
             progress(int(np.count_nonzero(stop)), n)
-        if ik is None:
-            break
-        moved = ik.ok
-        keep = still[moved]
-        active = active[keep]
-        q = ik.q[moved]
-        B = B_next[moved]
-        Tg, Xe, dh, tool, initial_mm = Tg[keep], Xe[keep], dh[keep], tool[keep], initial_mm[keep]
-        rep = random_small_poses(rng, active.size, repeat_sigma_mm, repeat_sigma_deg)
+        keep = ~finished
+        active, initial_mm = active[keep], initial_mm[keep]
         moves += 1
         moves_total += int(active.size)
     return TwinBatchResult(stop, iters, fin_mm, fin_deg, true_mm, true_deg, moves_total)
