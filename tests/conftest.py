@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
@@ -9,9 +11,17 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 settings.register_profile(
-    "default", max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+    "default",
+    max_examples=60,
+    deadline=None,
+    derandomize=True,  # the same examples on every run: CI cannot fail on a new draw
+    suppress_health_check=[HealthCheck.too_slow],
 )
-settings.load_profile("default")
+# `TRACKLOOP_HYPOTHESIS=explore python -m pytest` draws new examples (and more of them)
+settings.register_profile(
+    "explore", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.load_profile(os.environ.get("TRACKLOOP_HYPOTHESIS", "default"))
 
 
 def pose_error(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -27,8 +27,9 @@ def test_pure_translation_error_converges_in_one_move(n_t, b_t, t_t):
     target = tf.make_pose(np.eye(3), t_t)
     res = TargetingLoop(tf.inverse(N)).run(robot, RigidTracker(robot), target)
     assert res.converged
-    assert res.iterations == (0 if np.linalg.norm(np.subtract(t_t, b_t)) < 0.8 else 1)
-    assert res.final_mm < 1e-9
+    start_mm = float(np.linalg.norm(np.subtract(t_t, b_t)))
+    assert res.iterations == (0 if start_mm < 0.8 else 1)
+    assert res.final_mm < (start_mm + 1e-12 if res.iterations == 0 else 1e-9)
 
 
 def test_general_world_frames_one_move_with_exact_calibration(rng):
