@@ -208,3 +208,38 @@ def test_reproduce_keeps_earlier_files_on_failure(tmp_path, monkeypatch, capsys)
         main(["reproduce", "--preset", "experiment", "--no-alternatives", "--out", str(tmp_path)])
     assert json.loads((tmp_path / "summary.json").read_text()) == {"old": True}
     assert not [p for p in Path(tmp_path).iterdir() if p.name.startswith(".")]
+
+
+def test_reproduce_with_a_config_file(tmp_path, capsys):
+    cfg = tmp_path / "study.toml"
+    cfg.write_text('side = "left"\n[rule]\nmax_iterations = 20\n[t_nominal]\n'
+                   "rotvec_deg = [20, 0, 0]\ntranslation_mm = [0, 0, 100]\n")
+    out = tmp_path / "out"
+    assert main(["reproduce", "--preset", "experiment", "--config", str(cfg), "--out", str(out),
+                 "--no-alternatives"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["config"]["side"] == "left" and s["config"]["rule"]["max_iterations"] == 20
+    assert s["config"]["t_nominal"]["rotvec_deg"] == [20.0, 0.0, 0.0]
+    df = pd.read_parquet(out / "trials.parquet")
+    assert df.iterations.max() <= 20
+    # with 20 moves at most, 50 deg no longer converges from a 100 mm offset (0.845^20 > 0.01)
+    assert all(v["nmax_deg"] < 50.0 for v in s["variations"].values())
+
+
+@pytest.mark.parametrize(
+    ("text", "expect"),
+    [
+        ('{"rule": {"tol_mm": -1}}', "rule.tol_mm: expected a positive"),
+        ('{"sweeps": 1}', "unknown key 'sweeps'"),
+        ('{"n_axis": [0, 0, 0]}', "n_axis: expected a non-zero vector"),
+        ('{"n_theta_deg": {"start": 0, "stop": 60}}', "missing 'step'"),
+        ('{"side": "up"}', "side: expected 'right' or 'left'"),
+        ("{x", "not valid JSON"),
+        ('{"n_theta_deg": {"start": 0, "stop": 60, "step": 1e-5}}', "at most 5,000,000"),
+    ],
+)
+def test_bad_config_file(tmp_path, capsys, text, expect):
+    f = tmp_path / "c.json"
+    f.write_text(text)
+    code, _, err = run_cli(["reproduce", "--config", str(f), "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and expect in err and len(err.strip().splitlines()) == 1

@@ -30,6 +30,13 @@ def register(sub: Any) -> None:
         help="output folder (default ./trackloop-report)",
     )
     p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="JSON or TOML file of study settings applied over the preset (simulation, "
+        "experiment; see docs/study-config.md)",
+    )
+    p.add_argument(
         "--no-alternatives",
         action="store_true",
         help="skip the report's extra runs (alternative choices; for lab: the "
@@ -82,11 +89,19 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"preset: expected one of {', '.join(ALL_PRESETS)}, got {args.preset!r}")
     console = Console(stderr=True)
     if args.preset == "lab":
+        if args.config is not None:
+            raise InputError(
+                "--config: applies to the simulation and experiment presets; "
+                "the lab preset takes --repetitions, --frames, --calibration, --seed"
+            )
         return _run_lab(args, console, started)
-    from trackloop.studies.config import preset
-    from trackloop.studies.study import run_study
+    from trackloop.studies.config import load_config, preset
+    from trackloop.studies.study import check_trial_count, run_study
 
     cfg = preset(args.preset).with_(seed=args.seed)
+    if args.config is not None:
+        cfg = load_config(args.config, cfg)
+    check_trial_count(cfg)
     out = report.check_output_dir(args.out)
     with _progress(console) as bar:
         task = bar.add_task(f"{cfg.preset}: trials", total=cfg.n_trials)

@@ -152,3 +152,118 @@ def preset(name: str) -> StudyConfig:
             t_d_mm=Sweep(0.0, 150.0, 15.0),
         )
     raise InputError(f"preset: expected one of {', '.join(PRESETS)}, got {name!r}")
+
+
+_SWEEPS = ("n_theta_deg", "b0_theta_deg", "b0_d_mm", "t_theta_deg", "t_d_mm")
+_POSES = ("b0_nominal", "t_nominal")
+_VECTORS = ("n_axis", "b0_axis", "t_axis", "b0_dir", "t_dir")
+_RULE_KEYS = ("tol_mm", "tol_deg", "max_iterations", "divergence_factor")
+
+
+def _expect_mapping(value: Any, where: str, keys: tuple[str, ...]) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise InputError(f"{where}: expected a table/object with keys {', '.join(keys)}")
+    unknown = sorted(set(value) - set(keys))
+    if unknown:
+        raise InputError(f"{where}: unknown key {unknown[0]!r}; expected one of {', '.join(keys)}")
+    return value
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputError(f"{where}: expected a number, got {value!r}")
+    return float(value)
+
+
+def config_from_mapping(base: StudyConfig, data: Any, source: str = "config") -> StudyConfig:
+    """``base`` with the settings of ``data`` (parsed JSON/TOML) applied, validated.
+
+    Keys: ``n_theta_deg``, ``b0_theta_deg``, ``b0_d_mm``, ``t_theta_deg``, ``t_d_mm`` (each
+    ``{start, stop, step}``); ``b0_nominal``, ``t_nominal`` (``{rotvec_deg, translation_mm}``);
+    ``side``; ``n_axis``, ``b0_axis``, ``t_axis``, ``b0_dir``, ``t_dir`` (``[x, y, z]``);
+    ``rule`` (``{tol_mm, tol_deg, max_iterations, divergence_factor}``); ``gain``; ``seed``;
+    ``preset`` (a label). Every error names the key and what was expected.
+    """
+    allowed = ("preset", *_SWEEPS, *_POSES, "side", *_VECTORS, "rule", "gain", "seed")
+    d = _expect_mapping(data, source, allowed)
+    changes: dict[str, Any] = {}
+    for key in _SWEEPS:
+        if key in d:
+            s = _expect_mapping(d[key], f"{source}: {key}", ("start", "stop", "step"))
+            missing = [k for k in ("start", "stop", "step") if k not in s]
+            if missing:
+                raise InputError(f"{source}: {key}: missing {missing[0]!r} (start, stop, step)")
+            try:
+                changes[key] = Sweep(
+                    *(_number(s[k], f"{source}: {key}.{k}") for k in ("start", "stop", "step"))
+                )
+            except InputError as exc:
+                raise InputError(f"{source}: {key}: {exc}") from None
+    for key in _POSES:
+        if key in d:
+            p = _expect_mapping(d[key], f"{source}: {key}", ("rotvec_deg", "translation_mm"))
+            try:
+                changes[key] = PoseSpec(
+                    _vec3(p.get("rotvec_deg", (0.0, 0.0, 0.0)), f"{key}.rotvec_deg"),
+                    _vec3(p.get("translation_mm", (0.0, 0.0, 0.0)), f"{key}.translation_mm"),
+                )
+            except (InputError, TypeError, ValueError) as exc:
+                raise InputError(f"{source}: {key}: {exc}") from None
+    for key in _VECTORS:
+        if key in d:
+            changes[key] = _axis(d[key], f"{source}: {key}")
+    if "rule" in d:
+        r = _expect_mapping(d["rule"], f"{source}: rule", _RULE_KEYS)
+        vals = {k: getattr(base.rule, k) for k in _RULE_KEYS}
+        vals.update(r)
+        try:
+            changes["rule"] = StopRule(**vals)
+        except InputError as exc:
+            raise InputError(f"{source}: rule.{exc}") from None
+    if "side" in d:
+        changes["side"] = d["side"]
+    if "gain" in d:
+        changes["gain"] = _number(d["gain"], f"{source}: gain")
+    if "seed" in d:
+        if isinstance(d["seed"], bool) or not isinstance(d["seed"], int) or d["seed"] < 0:
+            raise InputError(f"{source}: seed: expected a whole number >= 0, got {d['seed']!r}")
+        changes["seed"] = d["seed"]
+    if "preset" in d:
+        if not isinstance(d["preset"], str) or not d["preset"]:
+            raise InputError(f"{source}: preset: expected a name, got {d['preset']!r}")
+        changes["preset"] = d["preset"]
+    try:
+        return replace(base, **changes)
+    except InputError as exc:
+        raise InputError(f"{source}: {exc}") from None
+
+
+def load_config(path: Any, base: StudyConfig) -> StudyConfig:
+    """Read a study configuration file (``.json`` or ``.toml``) over ``base``.
+
+    Raises
+    ------
+    InputError
+        Unreadable file, a syntax error (with its line), or a bad setting.
+    """
+    import json
+    import tomllib
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"--config: cannot read {p}: {exc.strerror or exc}") from None
+    try:
+        if p.suffix.lower() == ".toml":
+            data = tomllib.loads(text)
+        elif p.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            raise InputError(f"--config: expected a .json or .toml file, got {p.name}")
+    except json.JSONDecodeError as exc:
+        raise InputError(f"--config: {p}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"--config: {p}: not valid TOML ({exc})") from None
+    return config_from_mapping(base, data, str(p))

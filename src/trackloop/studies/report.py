@@ -505,8 +505,14 @@ def write_report_md(
     add(
         f"- Nominal poses: `B0_nom` = rotvec {cfg.b0_nominal.rotvec_deg}°, translation "
         f"{cfg.b0_nominal.translation_mm} mm; `T_nom` = rotvec {cfg.t_nominal.rotvec_deg}°, "
-        f"translation {cfg.t_nominal.translation_mm} mm: the target 100 mm ahead of the start "
-        "along the tool axis, a keyhole approach. With `T_nom = B0_nom` every `θ` variation is a "
+        f"translation {cfg.t_nominal.translation_mm} mm"
+        + (
+            ": the target 100 mm ahead of the start along the tool axis, a keyhole approach"
+            if cfg.t_nominal == PoseSpec(translation_mm=(0.0, 0.0, 100.0))
+            and cfg.b0_nominal == PoseSpec()
+            else " (set by the configuration file)"
+        )
+        + ". With `T_nom = B0_nom` every `θ` variation is a "
         "rotation about `N`'s own axis and converges in one move, which the paper's Fig. 3 "
         "rules out; so the paper's nominal start and target differed."
     )

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from trackloop.errors import InputError
 from trackloop.studies.config import UNITS, VARIATIONS, StudyConfig, Variation
 from trackloop.studies.engine import Arithmetic, BatchResult, run_batch
 from trackloop.studies.grid import Grid, build_grid
@@ -44,13 +45,33 @@ class StudyResult:
         )
 
 
+#: Largest grid run in one go (poses of every trial are held in memory: ~0.4 kB per trial).
+MAX_TRIALS = 5_000_000
+
+
+def check_trial_count(cfg: StudyConfig) -> None:
+    """Refuse a study too large for one run, before any work starts."""
+    if cfg.n_trials > MAX_TRIALS:
+        raise InputError(
+            f"study: {cfg.n_trials:,} trials asked for, at most {MAX_TRIALS:,} fit one run "
+            "(about 0.5 kB each); use coarser steps or split the sweep into several configs"
+        )
+
+
 def run_study(
     cfg: StudyConfig,
     arithmetic: Arithmetic = "rigid",
     variations: tuple[Variation, ...] = VARIATIONS,
     progress: Callable[[int, int], None] | None = None,
 ) -> StudyResult:
-    """Every trial of ``cfg`` through the engine, and the metrics of each variation."""
+    """Every trial of ``cfg`` through the engine, and the metrics of each variation.
+
+    Raises
+    ------
+    InputError
+        If the sweeps ask for more than :data:`MAX_TRIALS` trials in one run.
+    """
+    check_trial_count(cfg)
     grid = build_grid(cfg, variations)
     t0 = time.perf_counter()
     res = run_batch(
