@@ -15,7 +15,7 @@ import numpy as np
 from trackloop import __version__
 from trackloop.studies.config import UNITS, VARIATIONS, Variation
 from trackloop.studies.lab import CalibrationMode, LabConfig, LabResult, run_lab
-from trackloop.studies.report import LABELS, atomic_path
+from trackloop.studies.report import LABELS, atomic_path, write_trials_parquet
 from trackloop.targeting.stopping import Decision
 
 #: The paper's experimental values (Results; Methods for the technical accuracy).
@@ -413,14 +413,7 @@ def write_lab_report(res: LabResult, summary: dict[str, Any], out: Path) -> None
 
 
 def write_lab_parquet(res: LabResult, path: Path) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    table = pa.Table.from_pandas(res.trials_frame(), preserve_index=False)
-    meta = dict(table.schema.metadata or {})
-    meta[b"trackloop"] = json.dumps(lab_metadata(res.config)).encode()
-    with atomic_path(path) as tmp:
-        pq.write_table(table.replace_schema_metadata(meta), tmp)
+    write_trials_parquet(res.trials_frame(), lab_metadata(res.config), path)
 
 
 def run_and_write_lab(

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from trackloop import __version__
 from trackloop.errors import InputError
@@ -141,15 +142,21 @@ def summary_dict(study: StudyResult, elapsed_s: float) -> dict[str, Any]:
     }
 
 
-def write_parquet(study: StudyResult, path: Path) -> None:
+def write_trials_parquet(frame: pd.DataFrame, meta: dict[str, Any], path: Path) -> None:
+    """One row per trial, with ``meta`` (config, seed, version) under the schema key
+    ``trackloop``; written atomically."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pa.Table.from_pandas(study.trials_frame(), preserve_index=False)
-    meta = dict(table.schema.metadata or {})
-    meta[b"trackloop"] = json.dumps(metadata(study.config)).encode()
+    table = pa.Table.from_pandas(frame, preserve_index=False)
+    schema_meta = dict(table.schema.metadata or {})
+    schema_meta[b"trackloop"] = json.dumps(meta).encode()
     with atomic_path(path) as tmp:
-        pq.write_table(table.replace_schema_metadata(meta), tmp)
+        pq.write_table(table.replace_schema_metadata(schema_meta), tmp)
+
+
+def write_parquet(study: StudyResult, path: Path) -> None:
+    write_trials_parquet(study.trials_frame(), metadata(study.config), path)
 
 
 def _png_meta(cfg: StudyConfig) -> dict[str, str]:
