@@ -181,10 +181,13 @@ def test_reproduce_writes_figures_and_report(experiment_report):
 
 def test_bench_json(capsys):
     code, out, _ = run_cli(["bench", "--json", "--baseline-trials", "20", "--repeat", "1",
-                            "--twin-repetitions", "1", "--twin-baseline-trials", "3"], capsys)
+                            "--twin-repetitions", "1", "--twin-baseline-trials", "3",
+                            "--lab-repetitions", "1"], capsys)
     res = json.loads(out)
     assert code == 0
     twin = res.pop("twin")
+    lab = res.pop("lab")
+    assert lab["repetitions"] == 1 and lab["trials"] == 308 and lab["elapsed_s"] > 0
     assert set(res) == {"trials", "engine_s", "baseline_trials", "baseline_s", "speedup"}
     assert twin["baseline_trials"] == 3 and twin["batched_trials"] == 308
     assert twin["speedup"] == pytest.approx(

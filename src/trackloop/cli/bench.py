@@ -40,12 +40,18 @@ def register(sub: Any) -> None:
         default=30,
         help="trials of the per-trial Pinocchio twin loop (default 30; 0 skips the twin entry)",
     )
+    p.add_argument(
+        "--lab-repetitions",
+        type=_args.count,
+        default=20,
+        help="time the lab preset with this many repetitions (default 20; 0 skips)",
+    )
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from trackloop.errors import InputError
-    from trackloop.studies.bench import bench_engine, bench_twin
+    from trackloop.studies.bench import bench_engine, bench_lab, bench_twin
 
     if args.repeat < 1 or args.baseline_trials < 1:
         raise InputError("--repeat and --baseline-trials: expected whole numbers >= 1")
@@ -61,11 +67,17 @@ def run(args: argparse.Namespace) -> int:
     twin = None
     if args.twin_baseline_trials > 0:
         twin = bench_twin(args.twin_repetitions, args.twin_baseline_trials, args.seed, note)
+    lab = None
+    if args.lab_repetitions > 0:
+        note(f"lab preset, {args.lab_repetitions} repetitions")
+        lab = bench_lab(args.lab_repetitions, args.seed)
     if args.json:
         keys = ("trials", "engine_s", "baseline_trials", "baseline_s", "speedup")
         out: dict[str, Any] = {k: res[k] for k in keys}
         if twin is not None:
             out["twin"] = twin
+        if lab is not None:
+            out["lab"] = lab
         print(json.dumps(out))
         return 0
     print(f"trackloop {__version__} bench")
@@ -85,5 +97,10 @@ def run(args: argparse.Namespace) -> int:
             f"{twin['baseline_s']:.2f} s = {twin['baseline_iterations_per_s']:,.0f} /s"
         )
         print(f"  twin speedup: {twin['speedup']:.0f}x")
+    if lab is not None:
+        print(
+            f"  lab preset: {lab['trials']:,} trials ({lab['repetitions']} repetitions) in "
+            f"{lab['elapsed_s']:.1f} s (twin engine {lab['engine_s']:.1f} s)"
+        )
     print(f"elapsed {time.perf_counter() - t0:.1f} s")
     return 0

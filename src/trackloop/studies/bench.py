@@ -200,3 +200,18 @@ def bench_twin(
         "baseline_iterations_per_s": moves / baseline_s,
         "speedup": (batched_moves / batched_s) / (moves / baseline_s),
     }
+
+
+def bench_lab(repetitions: int = 20, seed: int = 0) -> dict[str, Any]:
+    """Wall time of the lab preset's main run (all repetitions of the grid through the twin,
+    calibration, metrics and technical accuracy; the report files not counted)."""
+    from trackloop.studies.lab import LabConfig, run_lab
+
+    t0 = time.perf_counter()
+    res = run_lab(LabConfig(repetitions=repetitions, seed=seed))
+    return {
+        "repetitions": repetitions,
+        "trials": int(res.result.stop.size),
+        "elapsed_s": time.perf_counter() - t0,
+        "engine_s": res.engine_s,
+    }
