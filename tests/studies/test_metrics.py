@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from trackloop.studies.metrics import fit_exponential, nmax_per_value, variation_metrics
 
@@ -53,3 +56,12 @@ def test_exponential_fit_recovers_parameters():
     assert f.b == pytest.approx(0.14, rel=1e-5)
     assert f.c == pytest.approx(3.0, rel=1e-4)
     assert f.r2 == pytest.approx(1.0, abs=1e-10)
+
+
+@given(arrays(bool, st.tuples(st.integers(1, 6), st.integers(1, 12))))
+def test_nmax_per_value_against_brute_force(conv):
+    n = np.arange(conv.shape[1], dtype=float) * 2.5
+    got = nmax_per_value(n, conv)
+    for row, m in zip(conv, got, strict=True):
+        ok = [k for k in range(row.size) if row[: k + 1].all()]
+        assert m == (float(n[max(ok)]) if ok else None)
