@@ -114,6 +114,10 @@ def test_reproduce_lab_writes_consistent_files(tmp_path):
 def test_simulate_calibration_then_calibrate(tmp_path, capsys):
     poses = tmp_path / "pairs.csv"
     assert main(["simulate-calibration", "--out", str(poses), "--samples", "20"]) == 0
+    meta_line = poses.read_text().splitlines()[1]
+    assert meta_line.startswith("# metadata: ")
+    meta = json.loads(meta_line.removeprefix("# metadata: "))
+    assert meta["trackloop_version"] == __version__ and meta["config"]["samples"] == 20
     truth = json.loads((tmp_path / "pairs.truth.json").read_text())
     assert truth["seed"] == 0 and truth["trackloop_version"] == __version__
     cal_path = tmp_path / "cal.json"

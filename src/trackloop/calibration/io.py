@@ -317,7 +317,9 @@ def _pose_from_values(values: list[float], layout: CsvLayout, where: str, prefix
     return _clean(T)
 
 
-def _write_csv(samples: PoseSamples, layout: CsvLayout) -> str:
+def _write_csv(
+    samples: PoseSamples, layout: CsvLayout, metadata: dict[str, Any] | None = None
+) -> str:
     header = ["sample"]
     for prefix in POSE_PREFIXES:
         sfx = QUATERNION_SUFFIXES if layout == "quaternion" else MATRIX_SUFFIXES
@@ -332,6 +334,8 @@ def _write_csv(samples: PoseSamples, layout: CsvLayout) -> str:
         )
         + "tcp_ = T_base_tcp, tool_ = T_tracker_tool, basedrf_ = T_tracker_basedrf\n"
     )
+    if metadata:
+        out.write(f"# metadata: {json.dumps(metadata, sort_keys=True)}\n")
     w = csv.writer(out, lineterminator="\n")
     w.writerow(header)
     for j in range(samples.n):
@@ -476,11 +480,12 @@ def _matrix_json(T: Array) -> list[list[float]]:
     return [[float(x) for x in row] for row in np.asarray(T, dtype=np.float64)]
 
 
-def _write_json_pairs(samples: PoseSamples) -> str:
-    doc = {
+def _write_json_pairs(samples: PoseSamples, metadata: dict[str, Any] | None = None) -> str:
+    doc: dict[str, Any] = {
         "format": POSE_PAIRS_FORMAT,
         "version": FORMAT_VERSION,
         "units": "mm",
+        **({"metadata": metadata} if metadata else {}),
         "samples": [
             {
                 "label": samples.labels[j],
@@ -533,17 +538,24 @@ def write_pose_pairs(
     *,
     format: str | None = None,
     csv_layout: CsvLayout = "quaternion",
+    metadata: dict[str, Any] | None = None,
 ) -> Path:
     """Write pose samples as CSV (``csv_layout`` quaternion or matrix) or JSON; atomic.
 
     Floats are written in their shortest round-trip form, so JSON and the CSV matrix layout
-    read back bit for bit; the quaternion layout to about 1e-16.
+    read back bit for bit; the quaternion layout to about 1e-16. ``metadata`` (where the data
+    came from: tool version, seed, settings) goes into a ``# metadata: {...}`` comment line of
+    a CSV or the top-level ``"metadata"`` key of a JSON file; readers ignore it.
     """
     p = Path(path)
     fmt = _format_of(p, format)
     if csv_layout not in get_args(CsvLayout):
         raise InputError(f"csv_layout: expected 'quaternion' or 'matrix', got {csv_layout!r}")
-    text = _write_csv(samples, csv_layout) if fmt == "csv" else _write_json_pairs(samples)
+    text = (
+        _write_csv(samples, csv_layout, metadata)
+        if fmt == "csv"
+        else _write_json_pairs(samples, metadata)
+    )
     return _atomic_write_text(p, text)
 
 

@@ -151,7 +151,19 @@ def run_simulate_calibration(args: argparse.Namespace) -> int:
         errors.repeat_sigma_mm,
         errors.repeat_sigma_deg,
     )
-    write_pose_pairs(args.out, samples)
+    config = {
+        k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "run"
+    }
+    write_pose_pairs(
+        args.out,
+        samples,
+        metadata={
+            "source": "trackloop simulate-calibration",
+            "trackloop_version": __version__,
+            "seed": args.seed,
+            "config": config,
+        },
+    )
     truth = {
         "format": "trackloop-calibration-truth",
         "version": 1,
