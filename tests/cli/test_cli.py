@@ -96,6 +96,11 @@ def test_simulate_table(capsys):
         (["simulate", "--max-iterations", "-3"], "--max-iterations: expected a whole number"),
         (["simulate", "--gain", "3"], "--gain: expected a number in (0, 2)"),
         (["reproduce", "--preset", "lab2"], "preset: expected one of"),
+        (["reproduce", "--preset", "lab", "--robot", "ur5"], "robot: expected one of"),
+        (["reproduce", "--preset", "lab", "--tracker", "vicon"], "tracker: expected one of"),
+        (["reproduce", "--preset", "lab", "--drf", "star"], "DRF shape 'star': expected"),
+        (["reproduce", "--preset", "lab", "--errors", "bad"], "errors: expected one of"),
+        (["reproduce", "--preset", "lab", "--repetitions", "0"], "repetitions: expected"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, expect, capsys):

@@ -142,3 +142,16 @@ def test_calibrate_bad_file_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "bad.csv" in err
     assert not (tmp_path / "c.json").exists()
+
+
+def test_lab_runs_for_another_robot_and_tracker():
+    from trackloop.models.lab import LabLayout
+
+    cfg = LabConfig(layout=LabLayout(robot="iiwa14", tracker="polaris_vega",
+                                     tool_drf="polaris_passive_a", base_drf="polaris_passive_a"),
+                    repetitions=1)
+    res = run_lab(cfg)
+    assert res.scene.robot.d_mm[0] == pytest.approx(360.0)  # iiwa 14: base to A2
+    assert res.scene.tracker.name == "polaris_vega"
+    n0 = res.grid.n_theta_deg <= 30.0
+    assert res.result.converged[n0].mean() > 0.8

@@ -62,6 +62,23 @@ def register(sub: Any) -> None:
         help="X* = N^-1 X with the true X, or with X from a simulated calibration",
     )
     lab.add_argument("--seed", type=_args.count, default=0, help="seed (default 0)")
+    lab.add_argument(
+        "--robot", default="lwr4plus", help="lab robot: lwr4plus, iiwa14, iiwa7 (default lwr4plus)"
+    )
+    lab.add_argument(
+        "--tracker",
+        default="optotrak_certus",
+        help="lab tracker: optotrak_certus, polaris_vega, polaris_spectra, "
+        "polaris_vicra (default optotrak_certus)",
+    )
+    lab.add_argument(
+        "--drf", default="optotrak_4led", help="marker shape of both DRFs (default optotrak_4led)"
+    )
+    lab.add_argument(
+        "--errors",
+        default="paper_lwr4plus",
+        help="kinematic-error preset of the arm (default paper_lwr4plus)",
+    )
     p.set_defaults(run=run)
 
 
@@ -127,11 +144,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_lab(args: argparse.Namespace, console: Any, started: float) -> int:
+    from trackloop.models.lab import LabLayout
+    from trackloop.models.tracker import drf_shape
     from trackloop.studies import report
     from trackloop.studies.lab import LabConfig
     from trackloop.studies.lab_report import run_and_write_lab
 
+    drf_shape(args.drf)  # refuses an unknown shape before any work
+    layout = LabLayout(robot=args.robot, tracker=args.tracker, tool_drf=args.drf, base_drf=args.drf)
     cfg = LabConfig(
+        layout=layout,
+        errors=args.errors,
         repetitions=args.repetitions,
         frames=args.frames,
         calibration=args.calibration,
