@@ -243,7 +243,7 @@ def test_reproduce_with_a_config_file(tmp_path, capsys):
         ('{"n_theta_deg": {"start": 0, "stop": 60}}', "missing 'step'"),
         ('{"side": "up"}', "side: expected 'right' or 'left'"),
         ("{x", "not valid JSON"),
-        ('{"n_theta_deg": {"start": 0, "stop": 60, "step": 1e-5}}', "at most 5,000,000"),
+        ('{"n_theta_deg": {"start": 0, "stop": 60, "step": 1e-5}}', "at most 50,000,000"),
     ],
 )
 def test_bad_config_file(tmp_path, capsys, text, expect):

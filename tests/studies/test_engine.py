@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -101,3 +103,21 @@ def test_engine_with_true_x_and_gain_matches_loop(rng):
         robot = IdealRobot(B0[i])
         loop = TargetingLoop(X_est[i], rule, 0.7).run(robot, RigidTracker(robot, X[i]), T[i])
         assert (loop.stop_reason, loop.iterations) == (res.stop[i], res.iterations[i])
+
+
+def test_study_in_blocks_equals_one_batch(grid_and_result, monkeypatch):
+    """run_study pushes the grid through in blocks; the trials come out the same, in order."""
+    from trackloop.studies import study
+
+    cfg, grid, res = grid_and_result
+    monkeypatch.setattr(study, "BLOCK_TRIALS", 7000)  # blocks smaller than one variation
+    seen = []
+    s = study.run_study(cfg, progress=lambda d, n: seen.append((d, n)))
+    np.testing.assert_array_equal(s.grid.variation, grid.variation)
+    np.testing.assert_array_equal(s.grid.value, grid.value)
+    np.testing.assert_array_equal(s.grid.n_theta_deg, grid.n_theta_deg)
+    np.testing.assert_array_equal(s.result.stop, res.stop)
+    np.testing.assert_array_equal(s.result.iterations, res.iterations)
+    np.testing.assert_allclose(s.result.final_mm, res.final_mm, atol=1e-12)
+    assert seen[-1] == (grid.n, grid.n) and all(n == grid.n for _, n in seen)
+    assert all(a[0] <= b[0] for a, b in itertools.pairwise(seen))

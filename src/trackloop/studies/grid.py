@@ -6,6 +6,7 @@ Eq. 8 of the paper: ``X = I``, ``G = Y = I`` (tracker = robot base), so the esti
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +16,27 @@ from trackloop.geometry import transforms as tf
 from trackloop.studies.config import VARIATIONS, PoseSpec, StudyConfig, Variation
 
 Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class TrialIndex:
+    """Per trial: variation (index into ``VARIATIONS``), its value and ``N_theta`` (deg)."""
+
+    variation: NDArray[np.int8]
+    value: Array
+    n_theta_deg: Array
+
+    @property
+    def n(self) -> int:
+        return int(self.value.shape[0])
+
+    @staticmethod
+    def concat(parts: list[TrialIndex]) -> TrialIndex:
+        return TrialIndex(
+            np.concatenate([p.variation for p in parts]),
+            np.concatenate([p.value for p in parts]),
+            np.concatenate([p.n_theta_deg for p in parts]),
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,6 +56,16 @@ class Grid:
     @property
     def n(self) -> int:
         return int(self.value.shape[0])
+
+    @property
+    def index(self) -> TrialIndex:
+        """Which trial is which, without the poses."""
+        return TrialIndex(self.variation, self.value, self.n_theta_deg)
+
+    @staticmethod
+    def concat(blocks: list[Grid]) -> Grid:
+        """The blocks one after the other (as :func:`grid_blocks` yields them)."""
+        return Grid(*(np.concatenate([getattr(b, f) for b in blocks]) for f in _GRID_FIELDS))
 
     def take(self, idx: NDArray[np.intp]) -> Grid:
         return Grid(
@@ -76,6 +108,51 @@ def _apply(nominal: Array, P: Array, side: str) -> Array:
     return tf.compose(nominal, P) if side == "right" else tf.compose(P, nominal)
 
 
+def grid_blocks(
+    cfg: StudyConfig,
+    variations: tuple[Variation, ...] = VARIATIONS,
+    T_base_tcp_nominal: Array | None = None,
+    T_tracker_target_nominal: Array | None = None,
+    T_tcp_tool: Array | None = None,
+    block_trials: int | None = None,
+) -> Iterator[Grid]:
+    """The trials of :func:`build_grid`, in the same order, as blocks of at most
+    ``block_trials`` trials (at least one variation value each; ``None``: one block per
+    variation). Large sweeps run block by block, so the poses of only one block are in memory.
+    """
+    n_vals = cfg.n_theta_deg.values()
+    m = len(n_vals)
+    X = np.eye(4) if T_tcp_tool is None else T_tcp_tool
+    X_est_per_n = tf.compose(tf.inverse(calibration_error(cfg, n_vals)), X)  # X* = N^-1 X (eq. 2)
+    B0_nom = nominal_pose(cfg.b0_nominal) if T_base_tcp_nominal is None else T_base_tcp_nominal
+    T_nom = (
+        nominal_pose(cfg.t_nominal)
+        if T_tracker_target_nominal is None
+        else T_tracker_target_nominal
+    )
+    for k, var in enumerate(VARIATIONS):
+        if var not in variations:
+            continue
+        all_vals = cfg.sweep(var).values()
+        per_block = all_vals.size if block_trials is None else max(1, block_trials // m)
+        on_b0 = var.startswith("B0")
+        axis = cfg.b0_axis if on_b0 else cfg.t_axis
+        direction = cfg.b0_dir if on_b0 else cfg.t_dir
+        for start in range(0, all_vals.size, per_block):
+            vals = all_vals[start : start + per_block]
+            P = perturbation(var, vals, axis, direction)
+            B0 = _apply(B0_nom, P, cfg.side) if on_b0 else np.broadcast_to(B0_nom, P.shape)
+            T = np.broadcast_to(T_nom, P.shape) if on_b0 else _apply(T_nom, P, cfg.side)
+            yield Grid(
+                np.full(vals.size * m, k, dtype=np.int8),
+                np.repeat(vals, m),
+                np.tile(n_vals, vals.size),
+                np.repeat(B0, m, axis=0),
+                np.repeat(T, m, axis=0),
+                np.tile(X_est_per_n, (vals.size, 1, 1)),
+            )
+
+
 def build_grid(
     cfg: StudyConfig,
     variations: tuple[Variation, ...] = VARIATIONS,
@@ -88,33 +165,19 @@ def build_grid(
     The nominal start, target and the calibration ``X`` default to the paper's simulation
     (``cfg.b0_nominal``, ``cfg.t_nominal``, ``X = I``); the digital twin passes its own.
     """
-    n_vals = cfg.n_theta_deg.values()
-    X = np.eye(4) if T_tcp_tool is None else T_tcp_tool
-    X_est_per_n = tf.compose(tf.inverse(calibration_error(cfg, n_vals)), X)  # X* = N^-1 X (eq. 2)
-    B0_nom = nominal_pose(cfg.b0_nominal) if T_base_tcp_nominal is None else T_base_tcp_nominal
-    T_nom = nominal_pose(cfg.t_nominal) if T_tracker_target_nominal is None else (
-        T_tracker_target_nominal
+    return Grid.concat(
+        list(grid_blocks(cfg, variations, T_base_tcp_nominal, T_tracker_target_nominal, T_tcp_tool))
     )
-    parts: list[tuple[int, Array, Array, Array, Array]] = []
-    for k, var in enumerate(VARIATIONS):
-        if var not in variations:
-            continue
-        vals = cfg.sweep(var).values()
-        on_b0 = var.startswith("B0")
-        axis = cfg.b0_axis if on_b0 else cfg.t_axis
-        direction = cfg.b0_dir if on_b0 else cfg.t_dir
-        P = perturbation(var, vals, axis, direction)
-        B0 = _apply(B0_nom, P, cfg.side) if on_b0 else np.broadcast_to(B0_nom, P.shape)
-        T = np.broadcast_to(T_nom, P.shape) if on_b0 else _apply(T_nom, P, cfg.side)
-        parts.append((k, vals, B0, T, X_est_per_n))
-    m = len(n_vals)
-    variation = np.concatenate([np.full(len(v) * m, k, dtype=np.int8) for k, v, *_ in parts])
-    value = np.concatenate([np.repeat(v, m) for _, v, *_ in parts])
-    n_theta = np.concatenate([np.tile(n_vals, len(v)) for _, v, *_ in parts])
-    B0_all = np.concatenate([np.repeat(B, m, axis=0) for _, _, B, _, _ in parts])
-    T_all = np.concatenate([np.repeat(T, m, axis=0) for _, _, _, T, _ in parts])
-    X_all = np.concatenate([np.tile(X, (len(v), 1, 1)) for _, v, _, _, X in parts])
-    return Grid(variation, value, n_theta, B0_all, T_all, X_all)
+
+
+_GRID_FIELDS = (
+    "variation",
+    "value",
+    "n_theta_deg",
+    "T_base_tcp0",
+    "T_tracker_target",
+    "T_tcp_tool_est",
+)
 
 
 @dataclass(frozen=True, slots=True)

@@ -12,7 +12,7 @@ import pandas as pd
 from trackloop.errors import InputError
 from trackloop.studies.config import UNITS, VARIATIONS, StudyConfig, Variation
 from trackloop.studies.engine import Arithmetic, BatchResult, run_batch
-from trackloop.studies.grid import Grid, build_grid
+from trackloop.studies.grid import Grid, TrialIndex, grid_blocks
 from trackloop.studies.metrics import VariationMetrics, variation_metrics
 from trackloop.targeting.stopping import Decision
 
@@ -20,7 +20,7 @@ from trackloop.targeting.stopping import Decision
 @dataclass(frozen=True)
 class StudyResult:
     config: StudyConfig
-    grid: Grid
+    grid: TrialIndex  # which trial is which; the poses are not kept (built block by block)
     result: BatchResult
     metrics: dict[Variation, VariationMetrics]
     engine_s: float
@@ -45,8 +45,10 @@ class StudyResult:
         )
 
 
-#: Largest grid run in one go (poses of every trial are held in memory: ~0.4 kB per trial).
-MAX_TRIALS = 5_000_000
+#: Largest study of one run: its per-trial results (~40 bytes a trial) stay in memory.
+MAX_TRIALS = 50_000_000
+#: Trials pushed through the engine at once; only one block's poses (~0.4 kB a trial) exist.
+BLOCK_TRIALS = 1_000_000
 
 
 def check_trial_count(cfg: StudyConfig) -> None:
@@ -54,7 +56,8 @@ def check_trial_count(cfg: StudyConfig) -> None:
     if cfg.n_trials > MAX_TRIALS:
         raise InputError(
             f"study: {cfg.n_trials:,} trials asked for, at most {MAX_TRIALS:,} fit one run "
-            "(about 0.5 kB each); use coarser steps or split the sweep into several configs"
+            "(their results stay in memory); use coarser steps or split the sweep into "
+            "several configs"
         )
 
 
@@ -72,18 +75,47 @@ def run_study(
         If the sweeps ask for more than :data:`MAX_TRIALS` trials in one run.
     """
     check_trial_count(cfg)
-    grid = build_grid(cfg, variations)
-    t0 = time.perf_counter()
-    res = run_batch(
-        grid.T_base_tcp0,
-        grid.T_tracker_target,
-        grid.T_tcp_tool_est,
-        cfg.rule,
-        cfg.gain,
-        arithmetic=arithmetic,
-        progress=progress,
+    total = sum(cfg.n_theta_deg.values().size * cfg.sweep(v).values().size for v in variations)
+    parts: list[BatchResult] = []
+    index: list[TrialIndex] = []
+    engine_s = 0.0
+    done_before = 0
+
+    def run(blocks: list[Grid]) -> None:
+        nonlocal engine_s, done_before
+        g = Grid.concat(blocks)
+        offset = done_before
+        t0 = time.perf_counter()
+        parts.append(
+            run_batch(
+                g.T_base_tcp0,
+                g.T_tracker_target,
+                g.T_tcp_tool_est,
+                cfg.rule,
+                cfg.gain,
+                arithmetic=arithmetic,
+                progress=None if progress is None else (lambda d, _n: progress(offset + d, total)),
+            )
+        )
+        engine_s += time.perf_counter() - t0
+        index.append(g.index)
+        done_before += g.n
+
+    pending: list[Grid] = []
+    for block in grid_blocks(cfg, variations, block_trials=BLOCK_TRIALS):
+        pending.append(block)
+        if sum(b.n for b in pending) >= BLOCK_TRIALS:
+            run(pending)
+            pending = []
+    if pending:
+        run(pending)
+    res = BatchResult(
+        *(
+            np.concatenate([getattr(r, f) for r in parts])
+            for f in ("stop", "iterations", "final_mm", "final_deg")
+        )
     )
-    engine_s = time.perf_counter() - t0
+    grid = TrialIndex.concat(index)
     n_vals = cfg.n_theta_deg.values()
     metrics: dict[Variation, VariationMetrics] = {}
     for k, var in enumerate(VARIATIONS):
