@@ -31,15 +31,12 @@ temporary file in the same folder and ``os.replace`` it onto the target.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import json
 import math
 import os
 import re
-import stat
-import tempfile
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -50,6 +47,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 import trackloop
+from trackloop import atomic
 from trackloop.calibration.handeye import (
     Calibration,
     Loss,
@@ -122,33 +120,12 @@ def _read_text(path: Path) -> str:
 
 
 def _atomic_write_text(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder + ``os.replace``.
-
-    A reader sees either the old file or the complete new one, never a partial write.
-    """
-    folder = path.parent if str(path.parent) else Path(".")
-    mode = 0o644
-    with contextlib.suppress(OSError):
-        mode = stat.S_IMODE(path.stat().st_mode)
+    """Write ``text`` to ``path`` atomically (:func:`trackloop.atomic.write_text`); a file
+    system error becomes an :class:`InputError` naming the file."""
     try:
-        fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+        return atomic.write_text(path, text)
     except OSError as exc:
         raise InputError(f"{path}: cannot write ({exc.strerror})") from None
-    tmp = Path(tmp_name)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        if isinstance(exc, OSError):
-            raise InputError(f"{path}: cannot write ({exc.strerror})") from None
-        raise
-    return path
 
 
 def _float_text(x: float) -> str:

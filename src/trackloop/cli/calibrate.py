@@ -121,11 +121,11 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
 
 def run_simulate_calibration(args: argparse.Namespace) -> int:
+    from trackloop.atomic import atomic_path
     from trackloop.calibration.io import write_pose_pairs
     from trackloop.models import robot_twin as twin
     from trackloop.models.lab import build_scene
     from trackloop.studies.lab import simulate_calibration_samples
-    from trackloop.studies.report import atomic_path
 
     t0 = time.perf_counter()
     if args.errors not in twin.ACCURACY_PRESETS:

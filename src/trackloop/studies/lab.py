@@ -35,7 +35,8 @@ from trackloop.models.lab import LabLayout, LabScene, build_scene
 from trackloop.studies.config import UNITS, VARIATIONS, StudyConfig, Variation, preset
 from trackloop.studies.grid import Grid, build_grid
 from trackloop.studies.lab_engine import TwinBatchResult, run_twin_batch
-from trackloop.studies.metrics import VariationMetrics, variation_metrics
+from trackloop.studies.metrics import VariationMetrics
+from trackloop.studies.study import metrics_by_variation
 from trackloop.targeting.stopping import Decision
 
 CalibrationMode = Literal["injected", "simulated"]
@@ -230,7 +231,15 @@ def run_lab(
         progress=progress,
     )
     engine_s = time.perf_counter() - t0
-    per_rep = [_metrics(study, g0, res, r) for r in range(cfg.repetitions)]
+    per_rep = [
+        metrics_by_variation(
+            study,
+            g0.variation,
+            res.converged[r * g0.n : (r + 1) * g0.n],
+            res.iterations[r * g0.n : (r + 1) * g0.n],
+        )
+        for r in range(cfg.repetitions)
+    ]
     acc = [
         twin.measure_open_loop_accuracy(
             scene.robot,
@@ -242,18 +251,3 @@ def run_lab(
         for r, arm in enumerate(arms)
     ]
     return LabResult(cfg, scene, g0, res, per_rep, acc, cal_err, engine_s)
-
-
-def _metrics(
-    study: StudyConfig, g: Grid, res: TwinBatchResult, rep: int
-) -> dict[Variation, VariationMetrics]:
-    n_vals = study.n_theta_deg.values()
-    out: dict[Variation, VariationMetrics] = {}
-    for k, var in enumerate(VARIATIONS):
-        rows = rep * g.n + np.flatnonzero(g.variation == k)
-        vals = study.sweep(var).values()
-        shape = (vals.size, n_vals.size)
-        out[var] = variation_metrics(
-            vals, n_vals, res.converged[rows].reshape(shape), res.iterations[rows].reshape(shape)
-        )
-    return out

@@ -13,9 +13,10 @@ from typing import Any
 import numpy as np
 
 from trackloop import __version__
+from trackloop.atomic import atomic_path
 from trackloop.studies.config import UNITS, VARIATIONS, Variation
 from trackloop.studies.lab import CalibrationMode, LabConfig, LabResult, run_lab
-from trackloop.studies.report import LABELS, atomic_path, write_trials_parquet
+from trackloop.studies.report import LABELS, write_trials_parquet
 from trackloop.targeting.stopping import Decision
 
 #: The paper's experimental values (Results; Methods for the technical accuracy).

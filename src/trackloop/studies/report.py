@@ -11,8 +11,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from trackloop import __version__
+from trackloop.atomic import atomic_path
 from trackloop.errors import InputError
 from trackloop.studies.config import UNITS, VARIATIONS, PoseSpec, StudyConfig, Variation
 from trackloop.studies.engine import Arithmetic, run_batch
@@ -84,22 +84,6 @@ def check_output_dir(out: Path) -> Path:
     except OSError as exc:
         raise InputError(f"--out: cannot write to folder {out}: {exc.strerror or exc}") from None
     return out
-
-
-@contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; move it onto ``path`` only on success."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        yield Path(tmp)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file normal permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _num(x: float | None) -> float | None:

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from numpy.typing import NDArray
 
 from trackloop.errors import InputError
 from trackloop.studies.config import UNITS, VARIATIONS, StudyConfig, Variation
@@ -116,15 +117,28 @@ def run_study(
         )
     )
     grid = TrialIndex.concat(index)
+    metrics = metrics_by_variation(cfg, grid.variation, res.converged, res.iterations, variations)
+    return StudyResult(cfg, grid, res, metrics, engine_s, arithmetic)
+
+
+def metrics_by_variation(
+    cfg: StudyConfig,
+    variation: NDArray[np.int8],
+    converged: NDArray[np.bool_],
+    iterations: NDArray[np.int32],
+    variations: tuple[Variation, ...] = VARIATIONS,
+) -> dict[Variation, VariationMetrics]:
+    """The metrics of each variation from per-trial results in grid order (variation-major,
+    then value, then ``N_theta``); ``variation`` holds each trial's index into VARIATIONS."""
     n_vals = cfg.n_theta_deg.values()
     metrics: dict[Variation, VariationMetrics] = {}
     for k, var in enumerate(VARIATIONS):
         if var not in variations:
             continue
-        rows = np.flatnonzero(grid.variation == k)
+        rows = np.flatnonzero(variation == k)
         vals = cfg.sweep(var).values()
         shape = (vals.size, n_vals.size)
         metrics[var] = variation_metrics(
-            vals, n_vals, res.converged[rows].reshape(shape), res.iterations[rows].reshape(shape)
+            vals, n_vals, converged[rows].reshape(shape), iterations[rows].reshape(shape)
         )
-    return StudyResult(cfg, grid, res, metrics, engine_s, arithmetic)
+    return metrics
