@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from trackloop.errors import Unreachable
+from trackloop.errors import InputError, Unreachable
 from trackloop.geometry import transforms as tf
 from trackloop.targeting import law
 from trackloop.targeting.protocols import Robot, Tracker
@@ -88,8 +88,6 @@ class TargetingLoop:
     def __init__(
         self, T_tcp_tool_est: ArrayLike, rule: StopRule | None = None, gain: float = 1.0
     ) -> None:
-        from trackloop.errors import InputError
-
         self.X_est = tf.check_rigid(T_tcp_tool_est, "calibration X*")
         if not (np.isfinite(gain) and 0.0 < gain < 2.0):
             raise InputError(f"gain: expected a number in (0, 2), got {gain!r}")
