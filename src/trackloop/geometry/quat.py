@@ -4,7 +4,7 @@ The study engine runs 10^5 trials at once; for that we store a batch of poses as
 ``q`` of shape ``(4, n)`` (scalar first: w, x, y, z) and ``t`` of shape ``(3, n)`` in mm. Each
 component is a contiguous row, so every kernel is a handful of whole-array operations. A unit
 quaternion is renormalised after each composition, so the poses stay rigid by construction
-(model.md, "A numerical trap").
+(docs/model-notes.md, "The numerical trap").
 
 These kernels are our own for speed; ``tests/geometry/test_quat.py`` checks each one value by
 value against :mod:`trackloop.geometry.transforms` and ``scipy.spatial.transform``.

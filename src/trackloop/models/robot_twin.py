@@ -102,7 +102,7 @@ class KinematicErrors:
 
 
 #: Tool of the paper's accuracy protocol: a straight 100 mm tool (needle guide) on the flange,
-#: the tool length of the Monte Carlo in facts.md.
+#: the tool length of the Monte Carlo of docs/digital-twin.md.
 PAPER_TOOL_LENGTH_MM = 100.0
 
 #: Joint configuration (deg) of the fixed target of the accuracy protocol, LWR 4+ with the
@@ -125,7 +125,7 @@ PAPER_TARGET_Q_DEG: tuple[float, ...] = (10.0, 45.0, -10.0, -75.0, 15.0, 60.0, 2
 #:   rotates the TCP frame about the TCP itself does both: constant in every configuration,
 #:   no position effect. So the orientation error sits in the tool (``sigma_tool_deg``), as a
 #:   tool calibration or flange mounting error would.
-#: * Position then comes from DH errors in the ratio of the facts.md Monte Carlo
+#: * Position then comes from DH errors in the ratio of that Monte Carlo
 #:   (``sigma_L`` mm = 10 x ``sigma_theta`` deg), scaled up from its 0.87 mm RMS at (0.2 mm,
 #:   0.02 deg), plus a 0.1 mm tool position error and a repeatability of 0.03 mm / 0.003 deg per
 #:   axis (a "+-0.1 mm" repeatability read as about 3 sigma of the distance; unverified).

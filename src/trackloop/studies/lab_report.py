@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from trackloop import __version__
-from trackloop.atomic import atomic_path
+from trackloop.atomic import atomic_path, replace_dir
 from trackloop.studies.config import UNITS, VARIATIONS, Variation
 from trackloop.studies.lab import CalibrationMode, LabConfig, LabResult, run_lab
 from trackloop.studies.report import LABELS, write_trials_parquet
@@ -132,13 +132,7 @@ def lab_summary(
         },
         "stop_reasons": {
             lab: int(np.count_nonzero(r.stop == code))
-            for code, lab in (
-                (1, "converged"),
-                (2, "diverged"),
-                (3, "max_iterations"),
-                (4, "no_measurement"),
-                (5, "unreachable"),
-            )
+            for code, lab in ((d.value, d.label) for d in Decision if d is not Decision.MOVE)
         },
         "calibration_error": {
             "mm_quartiles": _q([e[0] for e in res.calibration_errors]),
@@ -452,15 +446,17 @@ def run_and_write_lab(
                 [m["B0_d"].nmax_deg for m in alt.per_rep if m["B0_d"].nmax_deg is not None]
             ),
         }
-    write_lab_parquet(res, out / "trials.parquet")
-    plot_lab_figures(res, out)
-    summary = lab_summary(res, clock() - started, frames_effect, other)
-    write_lab_report(res, summary, out)
-    summary["elapsed_s"] = float(clock() - started)
-    with atomic_path(out / "summary.json") as tmp:
-        tmp.write_text(
-            json.dumps(summary, indent=2, allow_nan=False, default=_json_default), encoding="utf-8"
-        )
+    with replace_dir(out) as folder:  # the folder is replaced as a set
+        write_lab_parquet(res, folder / "trials.parquet")
+        plot_lab_figures(res, folder)
+        summary = lab_summary(res, clock() - started, frames_effect, other)
+        write_lab_report(res, summary, folder)
+        summary["elapsed_s"] = float(clock() - started)
+        with atomic_path(folder / "summary.json") as tmp:
+            tmp.write_text(
+                json.dumps(summary, indent=2, allow_nan=False, default=_json_default),
+                encoding="utf-8",
+            )
     return summary
 
 

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from trackloop import __version__
-from trackloop.atomic import atomic_path
+from trackloop.atomic import atomic_path, refuse_overwriting_inputs, replace_dir
 from trackloop.errors import InputError
 from trackloop.studies.config import UNITS, VARIATIONS, PoseSpec, StudyConfig, Variation
 from trackloop.studies.engine import Arithmetic, run_batch
@@ -28,7 +28,7 @@ from trackloop.studies.grid import build_grid, nominal_pose
 from trackloop.studies.metrics import VariationMetrics
 from trackloop.studies.study import StudyResult, run_study
 
-#: What the paper reports (model.md, "What the paper reports"), for the side-by-side tables.
+#: What the paper reports (docs/model-notes.md, "The paper's model"), for the side-by-side tables.
 PAPER_SIMULATION: dict[Variation, dict[str, Any]] = {
     "B0_theta": {"nmax": "≈ 55°", "iters": "≈ 65", "dependence": "none"},
     "B0_d": {"nmax": "54.25°", "iters": "≈ 65", "dependence": "none"},
@@ -65,24 +65,62 @@ def metadata(cfg: StudyConfig, extra: dict[str, Any] | None = None) -> dict[str,
     return out
 
 
-def check_output_dir(out: Path) -> Path:
-    """Create ``out`` if needed and make sure we can write there, before any work starts.
+#: The files a report folder holds (reproduce and the lab preset write the same set).
+REPORT_FILES = ("summary.json", "trials.parquet", "fig3.png", "fig4.png", "report.md")
+
+
+def _is_report_summary(path: Path) -> bool:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(doc, dict) and "preset" in doc and ("version" in doc or "config" in doc)
+
+
+def check_output_dir(
+    out: Path,
+    inputs: dict[str, Path | None] | None = None,
+    report_files: tuple[str, ...] = REPORT_FILES,
+) -> Path:
+    """Check, before any work starts, that the report folder ``out`` may be written.
+
+    The report replaces ``out`` as a whole (:func:`trackloop.atomic.replace_dir`), so ``out``
+    must not exist, be empty, or hold a trackloop report and nothing else: a folder with any
+    other file is refused rather than deleted. ``inputs`` (option name -> path) must not be
+    ``out`` nor lie inside it (:func:`trackloop.atomic.refuse_overwriting_inputs`). Nothing is
+    created here.
 
     Raises
     ------
     InputError
-        If ``out`` is a file, cannot be created, or is not writable.
+        ``out`` is a file, a folder with other content, holds an input, or its parent folder
+        does not exist or is not writable.
     """
     out = Path(out)
+    refuse_overwriting_inputs({"--out": out}, inputs or {})
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: expected a folder, but {out} is a file")
+    if out.is_dir():
+        try:
+            names = sorted(os.listdir(out))
+        except OSError as exc:
+            raise InputError(f"--out: cannot read folder {out}: {exc.strerror or exc}") from None
+        other = [n for n in names if n not in report_files]
+        if other or (names and not _is_report_summary(out / "summary.json")):
+            shown = ", ".join(other[:3]) + (f" and {len(other) - 3} more" if len(other) > 3 else "")
+            raise InputError(
+                f"--out: folder {out} is not a trackloop report"
+                + (f" (it holds {shown})" if other else " (no trackloop summary.json)")
+                + "; the report replaces its folder as a whole, so choose a new or empty folder"
+            )
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"--out: folder {parent} (where {out.name} goes) does not exist")
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=out, prefix=".write-test-")
-        os.close(fd)
-        os.unlink(probe)
+        probe = tempfile.mkdtemp(dir=parent, prefix=f".{out.name}.new-")
+        os.rmdir(probe)
     except OSError as exc:
-        raise InputError(f"--out: cannot write to folder {out}: {exc.strerror or exc}") from None
+        raise InputError(f"--out: cannot write in folder {parent}: {exc.strerror or exc}") from None
     return out
 
 
@@ -290,7 +328,7 @@ def alternatives(cfg: StudyConfig) -> list[Alternative]:
         ),
         (
             "naive arithmetic: general inverse",
-            "no re-orthonormalisation, inv() (model.md trap)",
+            "no re-orthonormalisation, inv() (the numerical trap)",
             cfg,
             "naive-inverse",
         ),
@@ -373,7 +411,7 @@ def write_report_md(
         f"(`θ = 2·atan2(‖q_v‖, |q_w|)`), at most {cfg.rule.max_iterations} moves; "
         "an iteration is one commanded move (a trial that starts on target has 0). "
         "Every pose stays rigid: the engine carries unit quaternions, renormalised after each "
-        "command (model.md, last section).\n"
+        "command (docs/model-notes.md, \"The numerical trap\").\n"
     )
     add(
         "**N_MAX** (the paper gives no exact definition). Per variation value `v`, "
@@ -578,13 +616,15 @@ def write_all(
     clock: Callable[[], float],
     with_alternatives: bool = True,
 ) -> dict[str, Any]:
-    """Write every report file into ``out``; return the summary written."""
+    """Write every report file; the folder ``out`` is replaced as a set
+    (:func:`trackloop.atomic.replace_dir`). Return the summary written."""
     alts = alternatives(study.config) if with_alternatives else []
-    write_parquet(study, out / "trials.parquet")
-    plot_fig3(study, out / "fig3.png")
-    plot_fig4(study, out / "fig4.png")
-    write_report_md(study, alts, clock() - started, out / "report.md")
-    summary = summary_dict(study, clock() - started)
-    with atomic_path(out / "summary.json") as tmp:
-        tmp.write_text(json.dumps(summary, indent=2, allow_nan=False), encoding="utf-8")
+    with replace_dir(out) as tmp:
+        write_parquet(study, tmp / "trials.parquet")
+        plot_fig3(study, tmp / "fig3.png")
+        plot_fig4(study, tmp / "fig4.png")
+        write_report_md(study, alts, clock() - started, tmp / "report.md")
+        summary = summary_dict(study, clock() - started)
+        with atomic_path(tmp / "summary.json") as path:
+            path.write_text(json.dumps(summary, indent=2, allow_nan=False), encoding="utf-8")
     return summary
