@@ -17,7 +17,11 @@ class InputError(TrackloopError, ValueError):
 
 
 class NotRigidError(InputError):
-    """A 4x4 matrix that should be a rigid transform is not one."""
+    """A value that should be a rigid 4x4 transform is not one: not an array of numbers, the
+    wrong shape, NaN or inf, or not rigid within the stated tolerance.
+
+    The message names the pose and what was wrong with it.
+    """
 
 
 class Unreachable(TrackloopError):

@@ -88,13 +88,13 @@ def check_output_dir(
     must not exist, be empty, or hold a trackloop report and nothing else: a folder with any
     other file is refused rather than deleted. ``inputs`` (option name -> path) must not be
     ``out`` nor lie inside it (:func:`trackloop.atomic.refuse_overwriting_inputs`). Nothing is
-    created here.
+    created here but the missing folders above ``out``.
 
     Raises
     ------
     InputError
-        ``out`` is a file, a folder with other content, holds an input, or its parent folder
-        does not exist or is not writable.
+        ``out`` is a file, a folder with other content, holds an input, or the folder above it
+        cannot be created or written.
     """
     out = Path(out)
     refuse_overwriting_inputs({"--out": out}, inputs or {})
@@ -114,9 +114,8 @@ def check_output_dir(
                 + "; the report replaces its folder as a whole, so choose a new or empty folder"
             )
     parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"--out: folder {parent} (where {out.name} goes) does not exist")
     try:
+        parent.mkdir(parents=True, exist_ok=True)
         probe = tempfile.mkdtemp(dir=parent, prefix=f".{out.name}.new-")
         os.rmdir(probe)
     except OSError as exc:

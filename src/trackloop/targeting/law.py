@@ -1,9 +1,10 @@
 """The law of the loop, once (Comparetti et al., IJARS 2014, eqs. 2-6).
 
-Frames (model.md): ``M_j = T_tracker_tool`` measured at iteration j, ``Tg = T_tracker_target``,
-``B_j = T_base_tcp`` the robot's Cartesian pose, ``X* = T_tcp_tool`` the estimated hand-eye
-calibration. Every function takes a :class:`~trackloop.geometry.algebra.PoseAlgebra`, so the same
-lines serve one trial (4x4 matrices) and 10^5 trials (batched quaternions).
+Frames (docs/conventions.md): ``M_j = T_tracker_tool`` measured at iteration j,
+``Tg = T_tracker_target``, ``B_j = T_base_tcp`` the robot's Cartesian pose, ``X* = T_tcp_tool``
+the estimated hand-eye calibration. Every function takes a
+:class:`~trackloop.geometry.algebra.PoseAlgebra`, so the same lines serve one trial (4x4
+matrices) and 10^5 trials (batched quaternions).
 """
 
 from __future__ import annotations
@@ -36,5 +37,5 @@ def correction(
 
 
 def next_command(T_base_tcp: P, C_j: P, alg: PoseAlgebra[P] = MATRIX) -> P:
-    """``B_{j+1} = B_j C*_j`` (eq. 6), kept a rigid transform (model.md, "A numerical trap")."""
+    """``B_{j+1} = B_j C*_j`` (eq. 6), kept rigid (docs/model-notes.md, "The numerical trap")."""
     return alg.rigid(alg.compose(T_base_tcp, C_j))

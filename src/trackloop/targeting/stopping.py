@@ -9,7 +9,12 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from trackloop.errors import InputError
+from trackloop.validate import number, whole
+
+#: Documented cap on :attr:`StopRule.max_iterations` (the paper uses 100). Ten thousand moves
+#: are hours of robot time, far beyond any clinical use; a larger value is a typo, and the
+#: per-trial records and the study engines' work grow with it.
+MAX_ITERATIONS = 10_000
 
 
 class Decision(IntEnum):
@@ -21,6 +26,9 @@ class Decision(IntEnum):
     MAX_ITERATIONS = 3
     NO_MEASUREMENT = 4
     UNREACHABLE = 5
+    BAD_MEASUREMENT = 6  # the tracker returned something that is not a rigid 4x4 pose
+    BAD_ROBOT_POSE = 7  # the robot reported something that is not a rigid 4x4 pose
+    BAD_COMMAND = 8  # the command computed is not a rigid 4x4 pose (a bug): never sent
 
     @property
     def label(self) -> str:
@@ -31,13 +39,18 @@ class Decision(IntEnum):
 class StopRule:
     """When the loop stops.
 
+    Every field accepts Python and numpy numbers (``np.float32(0.8)``, ``np.int64(5)``) and
+    stores a plain ``float`` / ``int``; anything else (a string, ``None``, a ``bool``, a list)
+    raises :class:`~trackloop.errors.InputError` naming the field.
+
     Parameters
     ----------
     tol_mm, tol_deg
         Thresholds on the residual ``R_j``: the loop has converged when its translation is below
         ``tol_mm`` **and** its rotation angle below ``tol_deg`` (paper: 0.8 mm, 0.05 deg).
     max_iterations
-        Most moves commanded (paper: 100). The residual after the last move is still checked.
+        Most moves commanded (paper: 100), at most :data:`MAX_ITERATIONS` (10,000). The
+        residual after the last move is still checked.
     divergence_factor
         Stop as diverged when the residual translation exceeds this many times the larger of
         the initial residual and ``tol_mm``, or becomes non-finite. With ``N`` a rotation of at
@@ -51,24 +64,17 @@ class StopRule:
     divergence_factor: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("tol_mm", "tol_deg", "divergence_factor"):
-            v = getattr(self, name)
-            if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
-                raise InputError(f"{name}: expected a positive finite number, got {v!r}")
-        if self.tol_deg >= 180.0:
-            raise InputError(f"tol_deg: expected less than 180 degrees, got {self.tol_deg!r}")
-        if self.divergence_factor <= 1.0:
-            raise InputError(
-                f"divergence_factor: expected a number above 1, got {self.divergence_factor!r}"
-            )
-        if (
-            isinstance(self.max_iterations, bool)
-            or not isinstance(self.max_iterations, int)
-            or self.max_iterations < 0
-        ):
-            raise InputError(
-                f"max_iterations: expected a whole number >= 0, got {self.max_iterations!r}"
-            )
+        # numpy scalars are valid numbers; stored as plain Python float / int
+        fields = {
+            "tol_mm": number(self.tol_mm, "tol_mm", positive=True),
+            "tol_deg": number(self.tol_deg, "tol_deg", positive=True, below=180.0),
+            "max_iterations": whole(
+                self.max_iterations, "max_iterations", minimum=0, maximum=MAX_ITERATIONS
+            ),
+            "divergence_factor": number(self.divergence_factor, "divergence_factor", above=1.0),
+        }
+        for name, value in fields.items():
+            object.__setattr__(self, name, value)  # frozen dataclass: set once, here
 
     @property
     def tol_rad(self) -> float:
