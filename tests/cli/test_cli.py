@@ -29,7 +29,9 @@ def test_simulate_json_matches_the_closed_form(capsys):
     code, out, _ = run_cli(["simulate", "--calibration-error-deg", "30", "--json"], capsys)
     assert code == 0
     res = json.loads(out)
-    assert set(res) == {"converged", "iterations", "final_mm", "final_deg", "stop_reason"}
+    assert set(res) == {
+        "converged", "iterations", "final_mm", "final_deg", "stop_reason", "reasons"
+    }
     f, t_perp = 2 * np.sin(np.radians(15)), 100 * np.sqrt(2 / 3)
     expected = next(k for k in range(1, 101) if f**k * t_perp < 0.8)
     assert res == {
@@ -38,6 +40,7 @@ def test_simulate_json_matches_the_closed_form(capsys):
         "final_mm": pytest.approx(f**expected * t_perp, rel=1e-9),
         "final_deg": pytest.approx(0.0, abs=1e-9),
         "stop_reason": "converged",
+        "reasons": {},
     }
 
 
@@ -95,12 +98,12 @@ def test_simulate_table(capsys):
         (["simulate", "--t-trans-dir", "1,2"], "--t-trans-dir: expected three numbers"),
         (["simulate", "--max-iterations", "-3"], "--max-iterations: expected a whole number"),
         (["simulate", "--gain", "3"], "--gain: expected a number in (0, 2)"),
-        (["reproduce", "--preset", "lab2"], "preset: expected one of"),
-        (["reproduce", "--preset", "lab", "--robot", "ur5"], "robot: expected one of"),
-        (["reproduce", "--preset", "lab", "--tracker", "vicon"], "tracker: expected one of"),
-        (["reproduce", "--preset", "lab", "--drf", "star"], "DRF shape 'star': expected"),
-        (["reproduce", "--preset", "lab", "--errors", "bad"], "errors: expected one of"),
-        (["reproduce", "--preset", "lab", "--repetitions", "0"], "repetitions: expected"),
+        (["reproduce", "--preset", "lab2"], "--preset: expected one of"),
+        (["reproduce", "--preset", "lab", "--robot", "ur5"], "--robot: expected one of"),
+        (["reproduce", "--preset", "lab", "--tracker", "vicon"], "--tracker: expected one of"),
+        (["reproduce", "--preset", "lab", "--drf", "star"], "--drf: expected one of"),
+        (["reproduce", "--preset", "lab", "--errors", "bad"], "--errors: expected one of"),
+        (["reproduce", "--preset", "lab", "--repetitions", "0"], "--repetitions: expected"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, expect, capsys):
@@ -192,6 +195,7 @@ def test_bench_json(capsys):
     assert code == 0
     twin = res.pop("twin")
     lab = res.pop("lab")
+    assert res.pop("reasons") == {}
     assert lab["repetitions"] == 1 and lab["trials"] == 308 and lab["elapsed_s"] > 0
     assert set(res) == {"trials", "engine_s", "baseline_trials", "baseline_s", "speedup"}
     assert twin["baseline_trials"] == 3 and twin["batched_trials"] == 308
@@ -206,7 +210,8 @@ def test_bench_json(capsys):
 def test_reproduce_keeps_earlier_files_on_failure(tmp_path, monkeypatch, capsys):
     from trackloop.studies import report
 
-    (tmp_path / "summary.json").write_text('{"old": true}')
+    old = '{"preset": "experiment", "version": "old"}'  # an earlier trackloop report
+    (tmp_path / "summary.json").write_text(old)
 
     def boom(*a, **k):
         raise OSError("disk full")
@@ -214,7 +219,7 @@ def test_reproduce_keeps_earlier_files_on_failure(tmp_path, monkeypatch, capsys)
     monkeypatch.setattr(report, "plot_fig4", boom)
     with pytest.raises(OSError):
         main(["reproduce", "--preset", "experiment", "--no-alternatives", "--out", str(tmp_path)])
-    assert json.loads((tmp_path / "summary.json").read_text()) == {"old": True}
+    assert (tmp_path / "summary.json").read_text() == old
     assert not [p for p in Path(tmp_path).iterdir() if p.name.startswith(".")]
 
 

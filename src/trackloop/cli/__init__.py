@@ -5,13 +5,20 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from trackloop import __version__
+from trackloop.cli._args import HelpFormatter
 from trackloop.errors import TrackloopError
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (``trackloop: error: ...``) and exit code 2."""
+    """argparse with one-line errors (``trackloop: error: ...``), exit code 2, and every
+    option's default in ``--help``."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message}\n")
@@ -23,9 +30,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="trackloop",
         description="Tracker-in-the-loop iterative targeting for surgical robots.",
+        epilog="`trackloop COMMAND --help` shows the options of a command.",
     )
     parser.add_argument("--version", action="version", version=f"trackloop {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = parser.add_subparsers(
+        dest="command", metavar="COMMAND", title="commands", parser_class=_Parser
+    )
     for module in (simulate, reproduce, bench, calibrate):
         module.register(sub)
     return parser
@@ -35,6 +45,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command is None:  # `trackloop` alone: what it can do
+        parser.print_help()
+        return 0
     try:
         return int(args.run(args))
     except TrackloopError as exc:

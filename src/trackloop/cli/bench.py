@@ -3,65 +3,132 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from typing import Any
 
 from trackloop import __version__
 from trackloop.cli import _args
+from trackloop.studies.config import ENGINE_TRIALS_PER_S, MAX_REPETITIONS, about, preset
+
+#: Documented caps (docs/study-config.md) and the rough speeds (one core) of their estimates.
+MAX_BASELINE_TRIALS = 10_000
+MAX_REPEAT = 100
+MAX_TWIN_BASELINE_TRIALS = 308  # the lab grid's trials: the sample is drawn without replacement
+LOOP_TRIALS_PER_S = 130
+PINOCCHIO_TRIALS_PER_S = 15
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("bench", help="time the batched engine against the per-trial loop")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p = sub.add_parser(
+        "bench",
+        help="time the batched engine against the per-trial loop",
+        description="Times the batched engine on the simulation grid (102,184 trials) against "
+        "the per-trial loop, the batched twin against a per-trial Pinocchio twin loop, and the "
+        "lab preset. Progress goes to stderr, results to stdout.",
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print one JSON object (default: a summary)"
+    )
     p.add_argument(
         "--baseline-trials",
         type=_args.count,
         default=1000,
-        help="trials of the grid sampled for the per-trial baseline (default 1000)",
+        metavar="N",
+        help="trials of the grid sampled for the per-trial baseline, 1 to "
+        f"{MAX_BASELINE_TRIALS:,} (default 1000)",
     )
     p.add_argument(
         "--repeat",
         type=_args.count,
         default=3,
-        help="engine runs; the median is reported (default 3)",
+        metavar="N",
+        help=f"engine runs, 1 to {MAX_REPEAT}; the median is reported (default 3)",
     )
-    p.add_argument("--seed", type=_args.count, default=0, help="seed of the baseline's sample")
+    p.add_argument(
+        "--seed", type=_args.count, default=0, metavar="N", help="seed of the samples (default 0)"
+    )
     p.add_argument(
         "--twin-repetitions",
         type=_args.count,
         default=3,
-        help="repetitions of the lab grid for the batched twin (default 3)",
+        metavar="N",
+        help="repetitions of the lab grid for the batched twin, 1 to "
+        f"{MAX_REPETITIONS:,} (default 3)",
     )
     p.add_argument(
         "--twin-baseline-trials",
         type=_args.count,
         default=30,
-        help="trials of the per-trial Pinocchio twin loop (default 30; 0 skips the twin entry)",
+        metavar="N",
+        help="trials of the per-trial Pinocchio twin loop, at most "
+        f"{MAX_TWIN_BASELINE_TRIALS} (default 30; 0 skips the twin entry)",
     )
     p.add_argument(
         "--lab-repetitions",
         type=_args.count,
         default=20,
-        help="time the lab preset with this many repetitions (default 20; 0 skips)",
+        metavar="N",
+        help=f"time the lab preset with this many repetitions, at most {MAX_REPETITIONS:,} "
+        "(default 20; 0 skips)",
     )
     p.set_defaults(run=run)
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """Bounds and caps of every count, before any work."""
+    from trackloop.studies.lab import repetitions_size
+
+    _args.check_at_least("--baseline-trials", args.baseline_trials, 1)
+    n = args.baseline_trials
+    _args.check_cap(
+        "--baseline-trials",
+        n,
+        MAX_BASELINE_TRIALS,
+        f"{n:,} per-trial loop trials ({about(n / LOOP_TRIALS_PER_S)} at "
+        f"~{LOOP_TRIALS_PER_S} trials/s)",
+    )
+    _args.check_at_least("--repeat", args.repeat, 1)
+    n = args.repeat * preset("simulation").n_trials
+    _args.check_cap(
+        "--repeat",
+        args.repeat,
+        MAX_REPEAT,
+        f"{args.repeat:,} engine runs, {n:,} trials ({about(n / ENGINE_TRIALS_PER_S)} at "
+        f"~{ENGINE_TRIALS_PER_S:,} trials/s)",
+    )
+    if args.twin_baseline_trials > 0:
+        _args.check_at_least("--twin-repetitions", args.twin_repetitions, 1)
+    _args.check_cap(
+        "--twin-repetitions",
+        args.twin_repetitions,
+        MAX_REPETITIONS,
+        repetitions_size(args.twin_repetitions),
+    )
+    n = args.twin_baseline_trials
+    _args.check_cap(
+        "--twin-baseline-trials",
+        n,
+        MAX_TWIN_BASELINE_TRIALS,
+        f"{n:,} per-trial Pinocchio twin trials ({about(n / PINOCCHIO_TRIALS_PER_S)} at "
+        f"~{PINOCCHIO_TRIALS_PER_S} trials/s), more than the lab grid holds",
+    )
+    _args.check_cap(
+        "--lab-repetitions",
+        args.lab_repetitions,
+        MAX_REPETITIONS,
+        repetitions_size(args.lab_repetitions),
+    )
+
+
 def run(args: argparse.Namespace) -> int:
-    from trackloop.errors import InputError
     from trackloop.studies.bench import bench_engine, bench_lab, bench_twin
 
-    if args.repeat < 1 or args.baseline_trials < 1:
-        raise InputError("--repeat and --baseline-trials: expected whole numbers >= 1")
-    if args.twin_baseline_trials > 0 and args.twin_repetitions < 1:
-        raise InputError("--twin-repetitions: expected a whole number >= 1")
+    check_args(args)
     t0 = time.perf_counter()
 
-    def note(msg: str) -> None:
-        if not args.json:
-            print(f"  {msg} ...", file=sys.stderr)
+    def note(msg: str) -> None:  # progress, on stderr (with --json too: stdout is the JSON)
+        print(f"  {msg} ...", file=sys.stderr, flush=True)
 
     res = bench_engine(args.baseline_trials, args.repeat, args.seed, progress=note)
     twin = None
@@ -78,7 +145,10 @@ def run(args: argparse.Namespace) -> int:
             out["twin"] = twin
         if lab is not None:
             out["lab"] = lab
-        print(json.dumps(out))
+        reasons: dict[str, str] = {}
+        out = _args.finite_or_null(out, reasons)
+        out["reasons"] = reasons
+        print(_args.dumps(out))
         return 0
     print(f"trackloop {__version__} bench")
     print(
@@ -86,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         f"(median of {len(res['engine_runs_s'])})"
     )
     print(f"  per-trial loop: {res['baseline_trials']:,} trials in {res['baseline_s']:.2f} s")
-    print(f"  speedup per trial: {res['speedup']:.0f}x")
+    print(f"  speedup per trial: {_args.num(res['speedup'], '.0f')}x")
     if twin is not None:
         print(
             f"  twin, batched: {twin['batched_moves']:,} targeting iterations in "
@@ -96,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
             f"  twin, per-trial Pinocchio loop: {twin['baseline_moves']:,} in "
             f"{twin['baseline_s']:.2f} s = {twin['baseline_iterations_per_s']:,.0f} /s"
         )
-        print(f"  twin speedup: {twin['speedup']:.0f}x")
+        print(f"  twin speedup: {_args.num(twin['speedup'], '.0f')}x")
     if lab is not None:
         print(
             f"  lab preset: {lab['trials']:,} trials ({lab['repetitions']} repetitions) in "

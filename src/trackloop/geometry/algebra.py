@@ -2,9 +2,9 @@
 
 The targeting law (:mod:`trackloop.targeting.law`) is written once against this protocol, so the
 single-trial loop (4x4 matrices) and the batched study engine (quaternions) run the same code.
-The two ``Naive*`` algebras reproduce the numerical trap of docs/model-notes.md on purpose: they skip the
-projection back onto SO(3), and one of them inverts with a transpose that is only valid for
-rigid input. They exist for the report's comparison, never for driving a robot.
+The two ``Naive*`` algebras reproduce the numerical trap of docs/model-notes.md on purpose:
+they skip the projection back onto SO(3), and one of them inverts with a transpose that is only
+valid for rigid input. They exist for the report's comparison, never for driving a robot.
 """
 
 from __future__ import annotations

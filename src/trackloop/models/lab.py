@@ -1,9 +1,9 @@
 """The paper's lab as a digital twin: robot, tool, DRFs and tracker placed in one scene.
 
-Frames (docs/conventions.md): ``T_tracker_base`` places the robot base in the tracker; ``X = T_tcp_tool``
-is the tool DRF on the tool; ``Y = T_basedrf_base`` the base DRF on the base, so the tracker sees
-``G = T_tracker_basedrf = T_tracker_base Y^-1`` and ``M_j = G Y B_j X`` (eq. 1) for the arm's
-*true* TCP pose ``B_j``.
+Frames (docs/conventions.md): ``T_tracker_base`` places the robot base in the tracker;
+``X = T_tcp_tool`` is the tool DRF on the tool; ``Y = T_basedrf_base`` the base DRF on the base,
+so the tracker sees ``G = T_tracker_basedrf = T_tracker_base Y^-1`` and ``M_j = G Y B_j X``
+(eq. 1) for the arm's *true* TCP pose ``B_j``.
 
 Default layout (our choice; the paper gives none): KUKA LWR 4+ carrying a 100 mm straight tool,
 home joints (0, -30, 0, 80, 0, -70, 0) deg put the TCP at about (567, 0, 346) mm with the tool

@@ -336,14 +336,14 @@ def _rms_to_sigma(rms_3d_mm: float) -> float:
     return rms_3d_mm / np.sqrt(3.0)
 
 
-# Sources of the numbers are named beside each (docs/digital-twin.md lists them). The measurement volumes are
-# illustrative shapes of the right size (about 1-2 m working distance, pyramid of +-20..30 deg);
-# none of them is taken from a vendor document: all UNVERIFIED.
+# Sources of the numbers are named beside each (docs/digital-twin.md lists them). The
+# measurement volumes are illustrative shapes of the right size (about 1-2 m working distance,
+# pyramid of +-20..30 deg); none of them is taken from a vendor document: all UNVERIFIED.
 TRACKERS: dict[str, TrackerModel] = {
     "optotrak_certus": TrackerModel(
         name="optotrak_certus",
         # Comparetti et al. 2014 state 0.15 mm accuracy; 0.1 mm x,y / 0.15 mm z per axis is the
-        # vendor datasheet figure (not checked against the datasheet: UNVERIFIED), used here as sigma.
+        # vendor datasheet figure (not checked against the datasheet: UNVERIFIED), used as sigma.
         fle_sigma_mm=(0.1, 0.1, 0.15),
         volume=Frustum(1500.0, 6000.0, np.radians(25.0), np.radians(20.0)),  # UNVERIFIED
         # Single active LED visible to about +-60 deg (ART marker documentation).

@@ -2,6 +2,10 @@
 
 All configs are frozen dataclasses validated on construction; degrees and millimetres appear
 here (the edge) and are converted to radians where poses are built.
+
+Every error names the setting by its key path (``t_nominal.rotvec_deg``, ``rule.tol_mm``) once,
+says what was expected and what was given; :func:`load_config` puts the file in front
+(``study.json: rule.tol_mm: expected a positive number, got -1``).
 """
 
 from __future__ import annotations
@@ -13,8 +17,9 @@ from typing import Any, Literal, get_args
 import numpy as np
 
 from trackloop.errors import InputError
-from trackloop.geometry.transforms import PAPER_DIRECTION_V, TRISECTRIX, unit_vector
-from trackloop.targeting.stopping import StopRule
+from trackloop.geometry.transforms import PAPER_DIRECTION_V, TRISECTRIX
+from trackloop.targeting.stopping import MAX_ITERATIONS, StopRule
+from trackloop.validate import is_number, number, whole
 
 Variation = Literal["B0_theta", "B0_d", "T_theta", "T_d"]
 VARIATIONS: tuple[Variation, ...] = get_args(Variation)
@@ -25,17 +30,90 @@ PRESETS: tuple[PresetName, ...] = get_args(PresetName)
 #: Units of each variation (for labels and files).
 UNITS: dict[Variation, str] = {"B0_theta": "deg", "B0_d": "mm", "T_theta": "deg", "T_d": "mm"}
 
+# --- documented caps (docs/study-config.md), checked before any work --------------------------
+
+# MAX_ITERATIONS (trackloop.targeting.stopping): most moves one trial may command.
+#: Largest study of one run (trackloop.studies.study): its per-trial results stay in memory.
+MAX_TRIALS = 50_000_000
+#: Most values one sweep may hold.
+MAX_SWEEP_VALUES = 10_000_000
+#: Largest angle a setting may give, degrees (sweep ends, the length of a rotation vector).
+MAX_ANGLE_DEG = 360.0
+#: Largest length a setting may give, mm (sweep ends, translation components): 1 km.
+MAX_LENGTH_MM = 1_000_000.0
+#: Longest label (``preset``).
+MAX_LABEL = 64
+#: Lab preset (trackloop.studies.lab): repetitions of its grid, tracker frames averaged per
+#: measurement, pose pairs of a simulated calibration.
+MAX_REPETITIONS = 1_000
+MAX_FRAMES = 10_000
+MAX_CALIBRATION_SAMPLES = 1_000
+
+#: Rough speeds of the batched engine on one core, for the size estimates of cap messages.
+ENGINE_TRIALS_PER_S = 100_000
+ENGINE_MOVES_PER_S = 5_000_000
+
+
+def about(seconds: float) -> str:
+    """A rough duration for a size estimate: ``~40 s``, ``~12 min``, ``~4 h``, ``~3 days``.
+
+    >>> about(15_400), about(95), about(0.2)
+    ('~4 h', '~2 min', '~1 s')
+    """
+    if not math.isfinite(seconds) or seconds > 1e12:
+        return "longer than anyone waits"
+    if seconds < 90:
+        return f"~{max(1, round(seconds))} s"
+    if seconds < 90 * 60:
+        return f"~{round(seconds / 60)} min"
+    if seconds < 48 * 3600:
+        return f"~{round(seconds / 3600)} h"
+    return f"~{round(seconds / 86400):,} days"
+
+
+def show(value: Any, limit: int = 60) -> str:
+    """``repr`` of a user's value for a one-line message, cut to ``limit`` characters."""
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    r = repr(value)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
+
 
 def _vec3(v: Any, name: str) -> tuple[float, float, float]:
-    a = np.asarray(v, dtype=np.float64)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise InputError(f"{name}: expected three finite numbers x,y,z, got {v!r}")
-    return (float(a[0]), float(a[1]), float(a[2]))
+    """Three finite numbers (not booleans) from a list, tuple or array."""
+    items = v.tolist() if isinstance(v, np.ndarray) and v.ndim == 1 else v
+    if (
+        not isinstance(items, list | tuple)
+        or len(items) != 3
+        or not all(is_number(c) and math.isfinite(float(c)) for c in items)
+    ):
+        raise InputError(f"{name}: expected three finite numbers [x, y, z], got {show(v)}")
+    return (float(items[0]), float(items[1]), float(items[2]))
 
 
 def _axis(v: Any, name: str) -> tuple[float, float, float]:
-    u = unit_vector(_vec3(v, name), name)
+    a = np.asarray(_vec3(v, name))
+    n = float(np.linalg.norm(a))
+    if n < 1e-12:
+        raise InputError(f"{name}: expected a non-zero vector [x, y, z], got {show(v)}")
+    u = a / n
     return (float(u[0]), float(u[1]), float(u[2]))
+
+
+def check_max_iterations(value: Any, name: str, n_trials: int | None = None) -> int:
+    """``value`` as a move cap in ``[0, MAX_ITERATIONS]``; the message of a too-large one gives
+    the work it would allow (over ``n_trials`` trials when given)."""
+    v = whole(value, name, minimum=0)
+    if v > MAX_ITERATIONS:
+        size = f"up to {v:,} moves per trial"
+        if n_trials:
+            moves = v * n_trials
+            size += (
+                f", {moves:,} over {n_trials:,} trials, {about(moves / ENGINE_MOVES_PER_S)} "
+                f"at ~{ENGINE_MOVES_PER_S:,} moves/s"
+            )
+        raise InputError(f"{name}: expected at most {MAX_ITERATIONS:,}, got {v:,} ({size})")
+    return v
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,16 +126,28 @@ class Sweep:
 
     def __post_init__(self) -> None:
         for name in ("start", "stop", "step"):
-            if not math.isfinite(getattr(self, name)):
-                raise InputError(f"sweep {name}: expected a finite number")
+            object.__setattr__(self, name, number(getattr(self, name), name))
         if self.step <= 0:
-            raise InputError(f"sweep step: expected a positive number, got {self.step!r}")
+            raise InputError(f"step: expected a positive number, got {self.step:g}")
         if self.stop < self.start:
-            raise InputError(f"sweep: expected stop >= start, got {self.start}..{self.stop}")
+            raise InputError(
+                f"stop: expected a number >= start ({self.start:g}), got {self.stop:g}"
+            )
+        n = (self.stop - self.start) / self.step
+        if not math.isfinite(n) or n + 1 > MAX_SWEEP_VALUES:
+            many = f"{math.floor(n + 1e-9) + 1:,}" if math.isfinite(n) else "too many"
+            raise InputError(
+                f"step: expected a step giving at most {MAX_SWEEP_VALUES:,} values from "
+                f"{self.start:g} to {self.stop:g}, got {self.step:g} ({many} values)"
+            )
+
+    @property
+    def count(self) -> int:
+        """Number of values (without building them)."""
+        return math.floor((self.stop - self.start) / self.step + 1e-9) + 1
 
     def values(self) -> np.ndarray:
-        n = math.floor((self.stop - self.start) / self.step + 1e-9) + 1
-        return np.asarray(self.start + self.step * np.arange(n), dtype=np.float64)
+        return np.asarray(self.start + self.step * np.arange(self.count), dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,10 +158,40 @@ class PoseSpec:
     translation_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "rotvec_deg", _vec3(self.rotvec_deg, "nominal rotvec_deg"))
-        object.__setattr__(
-            self, "translation_mm", _vec3(self.translation_mm, "nominal translation_mm")
-        )
+        rv = _vec3(self.rotvec_deg, "rotvec_deg")
+        angle = math.hypot(*rv)
+        if angle > MAX_ANGLE_DEG:
+            raise InputError(
+                f"rotvec_deg: expected a rotation of at most {MAX_ANGLE_DEG:g} degrees (the "
+                f"vector's length), got {show(list(rv))} ({angle:.4g} degrees)"
+            )
+        t = _vec3(self.translation_mm, "translation_mm")
+        if max(abs(c) for c in t) > MAX_LENGTH_MM:
+            raise InputError(
+                f"translation_mm: expected components within ±{MAX_LENGTH_MM:,.0f} mm, "
+                f"got {show(list(t))}"
+            )
+        object.__setattr__(self, "rotvec_deg", rv)
+        object.__setattr__(self, "translation_mm", t)
+
+
+_SWEEPS = ("n_theta_deg", "b0_theta_deg", "b0_d_mm", "t_theta_deg", "t_d_mm")
+_POSES = ("b0_nominal", "t_nominal")
+_VECTORS = ("n_axis", "b0_axis", "t_axis", "b0_dir", "t_dir")
+_RULE_KEYS = ("tol_mm", "tol_deg", "max_iterations", "divergence_factor")
+
+
+def _n_trials(sweeps: dict[str, Sweep]) -> int:
+    return sweeps["n_theta_deg"].count * sum(sweeps[k].count for k in _SWEEPS[1:])
+
+
+def _check_rule(rule: Any, n_trials: int) -> None:
+    if not isinstance(rule, StopRule):
+        raise InputError(f"rule: expected a StopRule, got {show(rule)}")
+    number(rule.tol_mm, "rule.tol_mm", positive=True)
+    number(rule.tol_deg, "rule.tol_deg", above=0.0, below=180.0)
+    check_max_iterations(rule.max_iterations, "rule.max_iterations", n_trials)
+    number(rule.divergence_factor, "rule.divergence_factor", above=1.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,12 +224,39 @@ class StudyConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("n_axis", "b0_axis", "t_axis", "b0_dir", "t_dir"):
-            object.__setattr__(self, name, _axis(getattr(self, name), name))
+        if (
+            not isinstance(self.preset, str)
+            or not 0 < len(self.preset) <= MAX_LABEL
+            or not self.preset.isprintable()
+        ):
+            raise InputError(
+                f"preset: expected a label of 1 to {MAX_LABEL} printable characters, "
+                f"got {show(self.preset)}"
+            )
+        for name in _SWEEPS:
+            s = getattr(self, name)
+            if not isinstance(s, Sweep):
+                raise InputError(f"{name}: expected a Sweep(start, stop, step), got {show(s)}")
+            bound, unit = (MAX_LENGTH_MM, "mm") if name.endswith("_mm") else (MAX_ANGLE_DEG, "deg")
+            for end in ("start", "stop"):
+                v = getattr(s, end)
+                if abs(v) > bound:
+                    raise InputError(
+                        f"{name}.{end}: expected a number within ±{bound:,.0f} {unit}, got {v:g}"
+                    )
+        for name in _POSES:
+            if not isinstance(getattr(self, name), PoseSpec):
+                raise InputError(
+                    f"{name}: expected a PoseSpec(rotvec_deg, translation_mm), "
+                    f"got {show(getattr(self, name))}"
+                )
         if self.side not in get_args(Side):
-            raise InputError(f"side: expected 'right' or 'left', got {self.side!r}")
-        if not (math.isfinite(self.gain) and 0.0 < self.gain < 2.0):
-            raise InputError(f"gain: expected a number in (0, 2), got {self.gain!r}")
+            raise InputError(f"side: expected 'right' or 'left', got {show(self.side)}")
+        for name in _VECTORS:
+            object.__setattr__(self, name, _axis(getattr(self, name), name))
+        _check_rule(self.rule, _n_trials({k: getattr(self, k) for k in _SWEEPS}))
+        object.__setattr__(self, "gain", number(self.gain, "gain", above=0.0, below=2.0))
+        object.__setattr__(self, "seed", whole(self.seed, "seed", minimum=0))
 
     def sweep(self, variation: Variation) -> Sweep:
         return {
@@ -121,8 +268,7 @@ class StudyConfig:
 
     @property
     def n_trials(self) -> int:
-        n = len(self.n_theta_deg.values())
-        return n * sum(len(self.sweep(v).values()) for v in VARIATIONS)
+        return _n_trials({k: getattr(self, k) for k in _SWEEPS})
 
     def with_(self, **changes: Any) -> StudyConfig:
         return replace(self, **changes)
@@ -151,91 +297,173 @@ def preset(name: str) -> StudyConfig:
             t_theta_deg=Sweep(0.0, 60.0, 6.0),
             t_d_mm=Sweep(0.0, 150.0, 15.0),
         )
-    raise InputError(f"preset: expected one of {', '.join(PRESETS)}, got {name!r}")
+    raise InputError(f"preset: expected one of {', '.join(PRESETS)}, got {show(name)}")
 
 
-_SWEEPS = ("n_theta_deg", "b0_theta_deg", "b0_d_mm", "t_theta_deg", "t_d_mm")
-_POSES = ("b0_nominal", "t_nominal")
-_VECTORS = ("n_axis", "b0_axis", "t_axis", "b0_dir", "t_dir")
-_RULE_KEYS = ("tol_mm", "tol_deg", "max_iterations", "divergence_factor")
-
-
-def _expect_mapping(value: Any, where: str, keys: tuple[str, ...]) -> dict[str, Any]:
+def _table(value: Any, where: str, keys: tuple[str, ...]) -> dict[str, Any]:
+    """``value`` as a mapping with no keys but ``keys``; ``where`` is its key path."""
+    at = f"{where}: " if where else ""
     if not isinstance(value, dict):
-        raise InputError(f"{where}: expected a table/object with keys {', '.join(keys)}")
-    unknown = sorted(set(value) - set(keys))
+        raise InputError(
+            f"{at}expected a table/object with keys {', '.join(keys)}, got {show(value)}"
+        )
+    unknown = [k for k in value if k not in keys]
     if unknown:
-        raise InputError(f"{where}: unknown key {unknown[0]!r}; expected one of {', '.join(keys)}")
+        raise InputError(f"{at}unknown key {unknown[0]!r}, expected one of {', '.join(keys)}")
     return value
 
 
-def _number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise InputError(f"{where}: expected a number, got {value!r}")
-    return float(value)
+def _under(prefix: str, build: Any) -> Any:
+    """``build()``, with ``prefix.`` put in front of the key its error names."""
+    try:
+        return build()
+    except InputError as exc:
+        raise InputError(f"{prefix}.{exc}") from None
+
+
+def _from_mapping(base: StudyConfig, data: Any) -> StudyConfig:
+    allowed = ("preset", *_SWEEPS, *_POSES, "side", *_VECTORS, "rule", "gain", "seed")
+    d = _table(data, "", allowed)
+    changes: dict[str, Any] = {}
+    for key in _SWEEPS:
+        if key in d:
+            s = _table(d[key], key, ("start", "stop", "step"))
+            missing = [k for k in ("start", "stop", "step") if k not in s]
+            if missing:
+                raise InputError(f"{key}: missing {missing[0]!r}, expected start, stop and step")
+            changes[key] = _under(key, lambda s=s: Sweep(s["start"], s["stop"], s["step"]))
+    for key in _POSES:
+        if key in d:
+            p = _table(d[key], key, ("rotvec_deg", "translation_mm"))
+            was: PoseSpec = getattr(base, key)  # a part not given keeps the base's value
+            changes[key] = _under(
+                key,
+                lambda p=p, was=was: PoseSpec(
+                    p.get("rotvec_deg", was.rotvec_deg),
+                    p.get("translation_mm", was.translation_mm),
+                ),
+            )
+    for key in _VECTORS:
+        if key in d:
+            changes[key] = _axis(d[key], key)
+    if "rule" in d:
+        r = _table(d["rule"], "rule", _RULE_KEYS)
+        sweeps = {k: changes.get(k, getattr(base, k)) for k in _SWEEPS}
+        vals = {k: getattr(base.rule, k) for k in _RULE_KEYS}
+        if "tol_mm" in r:
+            vals["tol_mm"] = number(r["tol_mm"], "rule.tol_mm", positive=True)
+        if "tol_deg" in r:
+            vals["tol_deg"] = number(r["tol_deg"], "rule.tol_deg", above=0.0, below=180.0)
+        if "max_iterations" in r:
+            vals["max_iterations"] = check_max_iterations(
+                r["max_iterations"], "rule.max_iterations", _n_trials(sweeps)
+            )
+        if "divergence_factor" in r:
+            vals["divergence_factor"] = number(
+                r["divergence_factor"], "rule.divergence_factor", above=1.0
+            )
+        changes["rule"] = _under("rule", lambda: StopRule(**vals))
+    for key in ("side", "gain", "seed", "preset"):
+        if key in d:
+            changes[key] = d[key]  # checked by StudyConfig, which names the key
+    return replace(base, **changes)
 
 
 def config_from_mapping(base: StudyConfig, data: Any, source: str = "config") -> StudyConfig:
     """``base`` with the settings of ``data`` (parsed JSON/TOML) applied, validated.
 
     Keys: ``n_theta_deg``, ``b0_theta_deg``, ``b0_d_mm``, ``t_theta_deg``, ``t_d_mm`` (each
-    ``{start, stop, step}``); ``b0_nominal``, ``t_nominal`` (``{rotvec_deg, translation_mm}``);
-    ``side``; ``n_axis``, ``b0_axis``, ``t_axis``, ``b0_dir``, ``t_dir`` (``[x, y, z]``);
-    ``rule`` (``{tol_mm, tol_deg, max_iterations, divergence_factor}``); ``gain``; ``seed``;
-    ``preset`` (a label). Every error names the key and what was expected.
+    ``{start, stop, step}``); ``b0_nominal``, ``t_nominal`` (``{rotvec_deg, translation_mm}``;
+    a part not given keeps ``base``'s); ``side``; ``n_axis``, ``b0_axis``, ``t_axis``,
+    ``b0_dir``, ``t_dir`` (``[x, y, z]``); ``rule`` (``{tol_mm, tol_deg, max_iterations,
+    divergence_factor}``; keys not given keep ``base``'s); ``gain``; ``seed``; ``preset`` (a
+    label). Every error reads ``SOURCE: key.path: what was expected, got what``.
     """
-    allowed = ("preset", *_SWEEPS, *_POSES, "side", *_VECTORS, "rule", "gain", "seed")
-    d = _expect_mapping(data, source, allowed)
-    changes: dict[str, Any] = {}
-    for key in _SWEEPS:
-        if key in d:
-            s = _expect_mapping(d[key], f"{source}: {key}", ("start", "stop", "step"))
-            missing = [k for k in ("start", "stop", "step") if k not in s]
-            if missing:
-                raise InputError(f"{source}: {key}: missing {missing[0]!r} (start, stop, step)")
-            try:
-                changes[key] = Sweep(
-                    *(_number(s[k], f"{source}: {key}.{k}") for k in ("start", "stop", "step"))
-                )
-            except InputError as exc:
-                raise InputError(f"{source}: {key}: {exc}") from None
-    for key in _POSES:
-        if key in d:
-            p = _expect_mapping(d[key], f"{source}: {key}", ("rotvec_deg", "translation_mm"))
-            try:
-                changes[key] = PoseSpec(
-                    _vec3(p.get("rotvec_deg", (0.0, 0.0, 0.0)), f"{key}.rotvec_deg"),
-                    _vec3(p.get("translation_mm", (0.0, 0.0, 0.0)), f"{key}.translation_mm"),
-                )
-            except (InputError, TypeError, ValueError) as exc:
-                raise InputError(f"{source}: {key}: {exc}") from None
-    for key in _VECTORS:
-        if key in d:
-            changes[key] = _axis(d[key], f"{source}: {key}")
-    if "rule" in d:
-        r = _expect_mapping(d["rule"], f"{source}: rule", _RULE_KEYS)
-        vals = {k: getattr(base.rule, k) for k in _RULE_KEYS}
-        vals.update(r)
-        try:
-            changes["rule"] = StopRule(**vals)
-        except InputError as exc:
-            raise InputError(f"{source}: rule.{exc}") from None
-    if "side" in d:
-        changes["side"] = d["side"]
-    if "gain" in d:
-        changes["gain"] = _number(d["gain"], f"{source}: gain")
-    if "seed" in d:
-        if isinstance(d["seed"], bool) or not isinstance(d["seed"], int) or d["seed"] < 0:
-            raise InputError(f"{source}: seed: expected a whole number >= 0, got {d['seed']!r}")
-        changes["seed"] = d["seed"]
-    if "preset" in d:
-        if not isinstance(d["preset"], str) or not d["preset"]:
-            raise InputError(f"{source}: preset: expected a name, got {d['preset']!r}")
-        changes["preset"] = d["preset"]
     try:
-        return replace(base, **changes)
+        return _from_mapping(base, data)
     except InputError as exc:
         raise InputError(f"{source}: {exc}") from None
+
+
+class _Duplicated(dict[str, Any]):
+    """A JSON object that gave the key ``duplicate`` more than once."""
+
+    duplicate: str = ""
+
+
+def _pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    duplicate = None
+    for k, v in pairs:
+        if k in out and duplicate is None:
+            duplicate = k
+        out[k] = v
+    if duplicate is None:
+        return out
+    marked = _Duplicated(out)
+    marked.duplicate = duplicate
+    return marked
+
+
+def _find_duplicate(value: Any, path: str = "") -> str | None:
+    """Key path of the first key given twice in a parsed JSON document, or None."""
+    if isinstance(value, _Duplicated):
+        return f"{path}.{value.duplicate}" if path else value.duplicate
+    if isinstance(value, dict):
+        for k, v in value.items():
+            found = _find_duplicate(v, f"{path}.{k}" if path else k)
+            if found:
+                return found
+    if isinstance(value, list):
+        for i, v in enumerate(value):
+            found = _find_duplicate(v, f"{path}[{i}]")
+            if found:
+                return found
+    return None
+
+
+def read_config_file(path: Any) -> Any:
+    """The parsed content of a ``.json`` or ``.toml`` study configuration file.
+
+    Raises
+    ------
+    InputError
+        Unreadable file, not UTF-8, a syntax error (with its line) or a key given twice.
+    """
+    import json
+    import tomllib
+    from pathlib import Path
+
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in (".json", ".toml"):
+        raise InputError(f"--config: expected a .json or .toml file, got {p.name}")
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise InputError(f"--config: cannot read {p}: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            f"--config: {p}: expected UTF-8 text, got byte 0x{raw[exc.start]:02x} at "
+            f"position {exc.start}"
+        ) from None
+    if suffix == ".toml":
+        try:
+            return tomllib.loads(text)  # refuses a key given twice itself
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"--config: {p}: not valid TOML ({exc})") from None
+    try:
+        data = json.loads(text, object_pairs_hook=_pairs)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"--config: {p}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except RecursionError:
+        raise InputError(f"--config: {p}: not valid JSON (nested too deeply)") from None
+    dup = _find_duplicate(data)
+    if dup is not None:
+        raise InputError(f"{p}: {dup}: given twice, expected each key once")
+    return data
 
 
 def load_config(path: Any, base: StudyConfig) -> StudyConfig:
@@ -244,26 +472,7 @@ def load_config(path: Any, base: StudyConfig) -> StudyConfig:
     Raises
     ------
     InputError
-        Unreadable file, a syntax error (with its line), or a bad setting.
+        Unreadable file, not UTF-8, a syntax error (with its line), a key given twice, or a
+        bad setting.
     """
-    import json
-    import tomllib
-    from pathlib import Path
-
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InputError(f"--config: cannot read {p}: {exc.strerror or exc}") from None
-    try:
-        if p.suffix.lower() == ".toml":
-            data = tomllib.loads(text)
-        elif p.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            raise InputError(f"--config: expected a .json or .toml file, got {p.name}")
-    except json.JSONDecodeError as exc:
-        raise InputError(f"--config: {p}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"--config: {p}: not valid TOML ({exc})") from None
-    return config_from_mapping(base, data, str(p))
+    return config_from_mapping(base, read_config_file(path), str(path))

@@ -3,8 +3,8 @@
 Each step applies :mod:`trackloop.targeting.law` (eqs. 2-6) to all trials still running, asks the
 model where the tool went (eq. 8: ``M_j = B_j X`` with the true ``X``), applies the shared stop
 rule, and drops finished trials from the batch. The default algebra carries unit quaternions,
-renormalised at each command, so every pose stays rigid (docs/model-notes.md, "The numerical trap"). The
-``naive-*`` arithmetics exist only to show that trap in the report.
+renormalised at each command, so every pose stays rigid (docs/model-notes.md, "The numerical
+trap"). The ``naive-*`` arithmetics exist only to show that trap in the report.
 """
 
 from __future__ import annotations
@@ -115,7 +115,8 @@ def run_batch(
         True ``X``; identity (eq. 8) when omitted.
     arithmetic
         ``"rigid"`` (quaternions, the default and fastest), ``"rigid-matrix"`` (4x4 with SVD
-        projection), or the two naive variants that reproduce the numerical trap of docs/model-notes.md.
+        projection), or the two naive variants that reproduce the numerical trap of
+        docs/model-notes.md.
     progress
         Called as ``progress(done, n)`` after each step.
     """

@@ -18,7 +18,9 @@ noise happens to be small. We average ``frames`` tracker frames per measurement 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -32,12 +34,24 @@ from trackloop.models import kinematics as kin
 from trackloop.models import robot_twin as twin
 from trackloop.models import tracker as trk
 from trackloop.models.lab import LabLayout, LabScene, build_scene
-from trackloop.studies.config import UNITS, VARIATIONS, StudyConfig, Variation, preset
+from trackloop.studies.config import (
+    MAX_CALIBRATION_SAMPLES,
+    MAX_FRAMES,
+    MAX_REPETITIONS,
+    UNITS,
+    VARIATIONS,
+    StudyConfig,
+    Variation,
+    about,
+    preset,
+    show,
+)
 from trackloop.studies.grid import Grid, build_grid
 from trackloop.studies.lab_engine import TwinBatchResult, run_twin_batch
 from trackloop.studies.metrics import VariationMetrics
 from trackloop.studies.study import metrics_by_variation
 from trackloop.targeting.stopping import Decision
+from trackloop.validate import number, whole
 
 CalibrationMode = Literal["injected", "simulated"]
 
@@ -46,9 +60,19 @@ def _lab_study() -> StudyConfig:
     return preset("experiment").with_(preset="lab")
 
 
+#: Rough speed of the batched twin on one core, for the size estimates of cap messages.
+TWIN_TRIALS_PER_S = 2_000
+
+
+def repetitions_size(repetitions: int, grid_trials: int | None = None) -> str:
+    """What ``repetitions`` repetitions of the lab grid cost, for a cap message."""
+    n = repetitions * (_lab_study().n_trials if grid_trials is None else grid_trials)
+    return f"{n:,} twin trials ({about(n / TWIN_TRIALS_PER_S)} at ~{TWIN_TRIALS_PER_S:,} trials/s)"
+
+
 @dataclass(frozen=True, slots=True)
 class LabConfig:
-    """Everything the lab preset depends on (validated)."""
+    """Everything the lab preset depends on (validated; errors name the field)."""
 
     layout: LabLayout = field(default_factory=LabLayout)
     study: StudyConfig = field(default_factory=_lab_study)
@@ -61,21 +85,66 @@ class LabConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.errors not in twin.ACCURACY_PRESETS:
+        if not isinstance(self.layout, LabLayout):
+            raise InputError(f"layout: expected a LabLayout, got {show(self.layout)}")
+        if not isinstance(self.study, StudyConfig):
+            raise InputError(f"study: expected a StudyConfig, got {show(self.study)}")
+        if not isinstance(self.errors, str) or self.errors not in twin.ACCURACY_PRESETS:
             raise InputError(
-                f"errors: expected one of {', '.join(twin.ACCURACY_PRESETS)}, got {self.errors!r}"
+                f"errors: expected one of {', '.join(twin.ACCURACY_PRESETS)}, "
+                f"got {show(self.errors)}"
             )
-        for name in ("repetitions", "frames", "calibration_samples"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise InputError(f"{name}: expected a whole number >= 1, got {v!r}")
+        reps = whole(self.repetitions, "repetitions", minimum=1)
+        if reps > MAX_REPETITIONS:
+            raise InputError(
+                f"repetitions: expected at most {MAX_REPETITIONS:,}, got {reps:,} "
+                f"({repetitions_size(reps, self.study.n_trials)})"
+            )
+        frames = whole(self.frames, "frames", minimum=1)
+        if frames > MAX_FRAMES:
+            raise InputError(
+                f"frames: expected at most {MAX_FRAMES:,} frames per measurement, got "
+                f"{frames:,} (the DRF is taken as static over the frames averaged)"
+            )
+        whole(
+            self.calibration_samples,
+            "calibration_samples",
+            minimum=1,
+            maximum=MAX_CALIBRATION_SAMPLES,
+        )
+        number(self.calibration_spread_deg, "calibration_spread_deg", above=0.0, below=180.0)
+        whole(self.seed, "seed", minimum=0)
         if self.calibration not in ("injected", "simulated"):
             raise InputError(
-                f"calibration: expected 'injected' or 'simulated', got {self.calibration!r}"
+                f"calibration: expected 'injected' or 'simulated', got {show(self.calibration)}"
             )
+
+    @property
+    def n_trials(self) -> int:
+        """Trials of the main run: every repetition of the grid."""
+        return self.repetitions * self.study.n_trials
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+#: ``observer(run, phase, done, total)``: ``run`` is the LabConfig of the :func:`run_lab` call,
+#: ``phase`` one of ``"start"`` (once per call, with its trial count), ``"calibration"``
+#: (repetitions calibrated), ``"twin"`` (trials done) and ``"accuracy"`` (repetitions measured;
+#: ``done == total`` ends the call).
+RunObserver = Callable[[LabConfig, str, int, int], None]
+_observer: ContextVar[RunObserver | None] = ContextVar("trackloop_lab_observer", default=None)
+
+
+@contextmanager
+def observe_runs(observer: RunObserver) -> Iterator[None]:
+    """Report the progress of every :func:`run_lab` call made inside the ``with`` block (the
+    main run and the report's extra runs alike) to ``observer``; nothing is printed here."""
+    token = _observer.set(observer)
+    try:
+        yield
+    finally:
+        _observer.reset(token)
 
 
 def true_arms(scene: LabScene, cfg: LabConfig) -> list[kin.DHRobot]:
@@ -178,7 +247,24 @@ class LabResult:
 def run_lab(
     cfg: LabConfig, progress: Callable[[int, int], None] | None = None, frames: int | None = None
 ) -> LabResult:
-    """All repetitions of the lab grid through the twin, with the metrics per repetition."""
+    """All repetitions of the lab grid through the twin, with the metrics per repetition.
+
+    ``progress(done, n)`` follows the twin's trials; inside :func:`observe_runs` every phase
+    is reported to the observer as well.
+    """
+    observer = _observer.get()
+
+    def note(phase: str, done: int, total: int) -> None:
+        if observer is not None:
+            observer(cfg, phase, done, total)
+
+    note("start", 0, cfg.n_trials)
+
+    def twin_progress(done: int, n: int) -> None:
+        if progress is not None:
+            progress(done, n)
+        note("twin", done, n)
+
     scene = build_scene(cfg.layout)
     errors = twin.ACCURACY_PRESETS[cfg.errors]
     arms = true_arms(scene, cfg)
@@ -187,6 +273,7 @@ def run_lab(
     cal_err: list[tuple[float, float]] = []
     for r, arm in enumerate(arms):
         if cfg.calibration == "simulated":
+            note("calibration", r, cfg.repetitions)
             samples = simulate_calibration_samples(
                 scene,
                 arm,
@@ -212,6 +299,7 @@ def run_lab(
         for X in X_base
     ]
     g0 = grids[0]
+    note("twin", 0, g0.n * cfg.repetitions)
     true_dh = np.concatenate([np.broadcast_to(a.dh, (g0.n, *a.dh.shape)) for a in arms])
     true_tool = np.concatenate([np.broadcast_to(a.T_flange_tcp, (g0.n, 4, 4)) for a in arms])
     t0 = time.perf_counter()
@@ -228,7 +316,7 @@ def run_lab(
         frames=cfg.frames if frames is None else frames,
         repeat_sigma_mm=errors.repeat_sigma_mm,
         repeat_sigma_deg=errors.repeat_sigma_deg,
-        progress=progress,
+        progress=twin_progress if progress is not None or observer is not None else None,
     )
     engine_s = time.perf_counter() - t0
     per_rep = [
@@ -240,14 +328,17 @@ def run_lab(
         )
         for r in range(cfg.repetitions)
     ]
-    acc = [
-        twin.measure_open_loop_accuracy(
-            scene.robot,
-            arm,
-            np.random.default_rng([cfg.seed, r, 3]),
-            repeat_sigma_mm=errors.repeat_sigma_mm,
-            repeat_sigma_deg=errors.repeat_sigma_deg,
+    acc = []
+    for r, arm in enumerate(arms):
+        note("accuracy", r, cfg.repetitions)
+        acc.append(
+            twin.measure_open_loop_accuracy(
+                scene.robot,
+                arm,
+                np.random.default_rng([cfg.seed, r, 3]),
+                repeat_sigma_mm=errors.repeat_sigma_mm,
+                repeat_sigma_deg=errors.repeat_sigma_deg,
+            )
         )
-        for r, arm in enumerate(arms)
-    ]
+    note("accuracy", cfg.repetitions, cfg.repetitions)
     return LabResult(cfg, scene, g0, res, per_rep, acc, cal_err, engine_s)

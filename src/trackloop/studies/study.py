@@ -11,7 +11,15 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from trackloop.errors import InputError
-from trackloop.studies.config import UNITS, VARIATIONS, StudyConfig, Variation
+from trackloop.studies.config import (
+    ENGINE_TRIALS_PER_S,
+    MAX_TRIALS,
+    UNITS,
+    VARIATIONS,
+    StudyConfig,
+    Variation,
+    about,
+)
 from trackloop.studies.engine import Arithmetic, BatchResult, run_batch
 from trackloop.studies.grid import Grid, TrialIndex, grid_blocks
 from trackloop.studies.metrics import VariationMetrics, variation_metrics
@@ -46,19 +54,29 @@ class StudyResult:
         )
 
 
-#: Largest study of one run: its per-trial results (~40 bytes a trial) stay in memory.
-MAX_TRIALS = 50_000_000
 #: Trials pushed through the engine at once; only one block's poses (~0.4 kB a trial) exist.
 BLOCK_TRIALS = 1_000_000
+#: Bytes of per-trial results kept in memory (stop code, iterations, final mm and deg, index).
+RESULT_BYTES_PER_TRIAL = 40
 
 
-def check_trial_count(cfg: StudyConfig) -> None:
-    """Refuse a study too large for one run, before any work starts."""
-    if cfg.n_trials > MAX_TRIALS:
+def _bytes(n: float) -> str:
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if n >= size:
+            return f"{n / size:,.1f} {unit}"
+    return f"{n / 1e3:,.0f} kB"
+
+
+def check_trial_count(cfg: StudyConfig, where: str = "study") -> None:
+    """Refuse a study too large for one run, before any work starts; ``where`` names what
+    asked for it (a config file, an option)."""
+    n = cfg.n_trials
+    if n > MAX_TRIALS:
         raise InputError(
-            f"study: {cfg.n_trials:,} trials asked for, at most {MAX_TRIALS:,} fit one run "
-            "(their results stay in memory); use coarser steps or split the sweep into "
-            "several configs"
+            f"{where}: {n:,} trials ({about(n / ENGINE_TRIALS_PER_S)} at "
+            f"~{ENGINE_TRIALS_PER_S:,} trials/s, {_bytes(n * RESULT_BYTES_PER_TRIAL)} of results "
+            f"in memory); at most {MAX_TRIALS:,} fit one run: use coarser steps or split the "
+            "sweep into several configs"
         )
 
 
@@ -76,7 +94,7 @@ def run_study(
         If the sweeps ask for more than :data:`MAX_TRIALS` trials in one run.
     """
     check_trial_count(cfg)
-    total = sum(cfg.n_theta_deg.values().size * cfg.sweep(v).values().size for v in variations)
+    total = sum(cfg.n_theta_deg.count * cfg.sweep(v).count for v in variations)
     parts: list[BatchResult] = []
     index: list[TrialIndex] = []
     engine_s = 0.0
