@@ -152,3 +152,17 @@ def test_an_input_inside_the_output_folder_is_refused(tmp_path):
     with pytest.raises(InputError, match="is the input"):
         atomic.refuse_overwriting_inputs({"--out": link}, {"--in": out})
     assert cfg.exists()
+
+
+def test_a_study_where_nothing_converges_writes_its_report_quietly(tmp_path, recwarn):
+    """max_iterations = 0: no trial converges; the report says so without crashing or warning."""
+    cfg = tmp_path / "zero.toml"
+    cfg.write_text("[rule]\nmax_iterations = 0\n", encoding="utf-8")
+    out = tmp_path / "rep"
+    assert (
+        main(["reproduce", "--preset", "experiment", "--config", str(cfg), "--out", str(out)]) == 0
+    )
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    assert all(v["nmax_deg"] is None for v in summary["variations"].values())
+    assert not [w for w in recwarn if "legend" in str(w.message)]
+    assert report.predicted_nmax_deg(10.0, 0.8, 0) == 0.0

@@ -16,7 +16,7 @@ from trackloop import __version__
 from trackloop.atomic import atomic_path, replace_dir
 from trackloop.studies.config import UNITS, VARIATIONS, Variation
 from trackloop.studies.lab import CalibrationMode, LabConfig, LabResult, run_lab
-from trackloop.studies.report import LABELS, write_trials_parquet
+from trackloop.studies.report import LABELS, legend, write_trials_parquet
 from trackloop.targeting.stopping import Decision
 
 #: The paper's experimental values (Results; Methods for the technical accuracy).
@@ -215,7 +215,7 @@ def plot_lab_figures(res: LabResult, out: Path) -> None:
         ax.set_ylabel("iterations to converge")
         ax.set_ylim(0, 105)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=9, loc="upper left")
+        legend(ax, fontsize=9, loc="upper left")
     fig.suptitle(
         f"Lab twin: iterations at N_MAX ({res.config.repetitions} repetitions, "
         f"{res.config.frames} frames per measurement)"
@@ -247,7 +247,7 @@ def plot_lab_figures(res: LabResult, out: Path) -> None:
     ax.set_ylabel("maximum number of iterations")
     ax.set_title("Lab twin: maximum iterations against Nθ (all B0 and T values)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper left")
+    legend(ax, fontsize=8, loc="upper left")
     with atomic_path(out / "fig4.png") as tmp:
         fig.savefig(tmp, dpi=100, format="png", metadata=meta)
     plt.close(fig)

@@ -187,6 +187,12 @@ def _png_meta(cfg: StudyConfig) -> dict[str, str]:
     }
 
 
+def legend(ax: Any, **kwargs: Any) -> None:
+    """A legend where the axes have labelled artists (none when nothing converged)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kwargs)
+
+
 def plot_fig3(study: StudyResult, path: Path) -> None:
     """Fig. 3 redrawn: iterations at N_MAX against each variation of B0 and T."""
     import matplotlib
@@ -222,7 +228,7 @@ def plot_fig3(study: StudyResult, path: Path) -> None:
         ax.set_ylabel("iterations to converge")
         ax.set_ylim(0, study.config.rule.max_iterations + 5)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=9, loc="lower right")
+        legend(ax, fontsize=9, loc="lower right")
     fig.suptitle(f"Iterations at N_MAX against B0 and T variations ({study.config.preset} preset)")
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100, format="png", metadata=_png_meta(study.config))
@@ -269,7 +275,7 @@ def plot_fig4(study: StudyResult, path: Path) -> None:
     ax.set_ylabel("maximum number of iterations")
     ax.set_title(f"Maximum iterations against Nθ, up to N_MAX ({study.config.preset} preset)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper left")
+    legend(ax, fontsize=8, loc="upper left")
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100, format="png", metadata=_png_meta(study.config))
     plt.close(fig)
@@ -284,6 +290,8 @@ def predicted_nmax_deg(residual_perp_mm: float, tol_mm: float, max_iterations: i
     """
     if residual_perp_mm < tol_mm:
         return 180.0
+    if max_iterations < 1:
+        return 0.0  # no move allowed: a trial off target never converges
     f = (tol_mm / residual_perp_mm) ** (1.0 / max_iterations)
     return math.degrees(2.0 * math.asin(min(1.0, f / 2.0)))
 
