@@ -30,3 +30,13 @@ class Unreachable(TrackloopError):
 
 class NoMeasurement(TrackloopError):
     """The tracker has no valid measurement (markers out of view or out of volume)."""
+
+
+class RobotError(TrackloopError):
+    """The robot link failed: no answer within its timeout, an error status, a dropped
+    connection. The loop stops with ``robot_error`` and sends nothing more."""
+
+
+class SafetyStop(TrackloopError):
+    """The safety supervisor refused a command or stopped the session; the message says which
+    limit and by how much."""

@@ -24,17 +24,26 @@ at once with its own stop reason and a message, and nothing is sent to the robot
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from trackloop.errors import InputError, NotRigidError, Unreachable
+from trackloop.errors import (
+    InputError,
+    NoMeasurement,
+    NotRigidError,
+    RobotError,
+    SafetyStop,
+    Unreachable,
+)
 from trackloop.geometry import transforms as tf
 from trackloop.targeting import checks, law
-from trackloop.targeting.protocols import Robot, Tracker
+from trackloop.targeting.protocols import Measurement, Robot, Tracker
 from trackloop.targeting.stopping import Decision, StopRule
+from trackloop.targeting.supervisor import Supervisor
 
 Array = NDArray[np.float64]
 
@@ -63,6 +72,7 @@ class IterationRecord:
     decision: Decision
     T_base_tcp_next: Array | None = None
     message: str = ""
+    measurement: Measurement | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,11 +140,19 @@ class TargetingLoop:
         self.rule = rule if rule is not None else StopRule()
         self.gain = checks.check_gain(gain)
 
-    def run(self, robot: Robot, tracker: Tracker, T_tracker_target: ArrayLike) -> LoopResult:
+    def run(
+        self,
+        robot: Robot,
+        tracker: Tracker,
+        T_tracker_target: ArrayLike,
+        supervisor: Supervisor | None = None,
+        on_record: Callable[[IterationRecord], None] | None = None,
+    ) -> LoopResult:
         """Run the loop until a stop rule holds.
 
-        Each iteration reads ``robot.pose()`` and ``tracker.measure_tool()``, checks both, then
-        either stops or computes the command, checks it and sends it with ``robot.move()``.
+        Each iteration reads ``robot.pose()`` and the tracker (``measure()`` where it has one,
+        else ``measure_tool()``), checks both, then either stops or computes the command, has
+        the ``supervisor`` check it and sends it with ``robot.move()``.
 
         Parameters
         ----------
@@ -142,14 +160,22 @@ class TargetingLoop:
         tracker : Tracker
         T_tracker_target : array_like (4, 4)
             The target ``Tg`` in the tracker frame, mm.
+        supervisor : Supervisor, optional
+            The safety supervisor (:mod:`trackloop.targeting.supervisor`): it sees every
+            measurement and residual and every command before it is sent, and can only refuse.
+        on_record : callable, optional
+            Called with each :class:`IterationRecord` as soon as it exists (a live display, a
+            session log), before the command in it is sent.
 
         Returns
         -------
         LoopResult
-            Never raises for what the devices do: a lost view (``no_measurement``), a refused
-            move (``unreachable``), a robot pose or measurement that is not a finite rigid 4x4
-            transform (``bad_robot_pose``, ``bad_measurement``), or a command that is not one
-            (``bad_command``, never sent) each end the run with its stop reason and a message.
+            Never raises for what the devices do: a lost view or a stale or dropped tracker link
+            (``no_measurement``), a refused move (``unreachable``), a robot pose or measurement
+            that is not a finite rigid 4x4 transform (``bad_robot_pose``, ``bad_measurement``),
+            a command that is not one (``bad_command``), a supervisor refusal (``safety_stop``)
+            or a failed robot link (``robot_error``) each end the run with its stop reason and a
+            message; nothing is sent after it.
 
         Raises
         ------
@@ -162,55 +188,54 @@ class TargetingLoop:
         initial_mm = np.nan
         moves = 0
 
-        def stop(record: IterationRecord) -> LoopResult:
+        def emit(record: IterationRecord) -> None:
             records.append(record)
+            if on_record is not None:
+                on_record(record)
+
+        def stop(record: IterationRecord) -> LoopResult:
+            emit(record)
             return LoopResult(record.decision, moves, last_mm, last_deg, tuple(records))
 
+        def early(decision: Decision, message: str, **fields: Any) -> LoopResult:
+            base: dict[str, Any] = {
+                "T_base_tcp": None,
+                "T_tracker_tool": None,
+                "residual": None,
+                "residual_mm": np.nan,
+                "residual_deg": np.nan,
+            }
+            base.update(fields)
+            return stop(IterationRecord(moves, decision=decision, message=message, **base))
+
         while True:
-            B_read = robot.pose()
+            try:
+                B_read = robot.pose()
+            except RobotError as exc:
+                return early(Decision.ROBOT_ERROR, f"robot pose: {exc}")
             try:
                 B = checks.check_pose(B_read, checks.ROBOT_POSE)
             except NotRigidError as exc:
-                return stop(
-                    IterationRecord(
-                        moves,
-                        checks.as_read(B_read),
-                        None,
-                        None,
-                        np.nan,
-                        np.nan,
-                        Decision.BAD_ROBOT_POSE,
-                        message=str(exc),
-                    )
+                return early(Decision.BAD_ROBOT_POSE, str(exc), T_base_tcp=checks.as_read(B_read))
+            try:
+                meas = _measure(tracker)
+            except NoMeasurement as exc:
+                return early(Decision.NO_MEASUREMENT, f"tracking lost: {exc}", T_base_tcp=B)
+            if meas is None:
+                return early(
+                    Decision.NO_MEASUREMENT,
+                    "no valid tool measurement (out of view or volume)",
+                    T_base_tcp=B,
                 )
-            M_read = tracker.measure_tool()
-            if M_read is None:
-                return stop(
-                    IterationRecord(
-                        moves,
-                        B,
-                        None,
-                        None,
-                        np.nan,
-                        np.nan,
-                        Decision.NO_MEASUREMENT,
-                        message="no valid tool measurement (out of view or volume)",
-                    )
-                )
+            M_read = meas.T_tracker_tool
             try:
                 M = checks.check_pose(M_read, checks.MEASUREMENT)
             except NotRigidError as exc:
-                return stop(
-                    IterationRecord(
-                        moves,
-                        B,
-                        checks.as_read(M_read),
-                        None,
-                        np.nan,
-                        np.nan,
-                        Decision.BAD_MEASUREMENT,
-                        message=str(exc),
-                    )
+                return early(
+                    Decision.BAD_MEASUREMENT,
+                    str(exc),
+                    T_base_tcp=B,
+                    T_tracker_tool=checks.as_read(M_read),
                 )
             with np.errstate(over="ignore", invalid="ignore"):  # a runaway residual: diverged
                 R = law.residual(M, target)
@@ -219,37 +244,71 @@ class TargetingLoop:
             last_deg = float(np.degrees(last_rad))
             if moves == 0:
                 initial_mm = last_mm
+            seen: dict[str, Any] = {"T_base_tcp": B, "T_tracker_tool": M, "residual": R}
+            seen |= {"residual_mm": last_mm, "residual_deg": last_deg, "measurement": meas}
+            if supervisor is not None:
+                try:
+                    supervisor.check_measurement(meas, moves)
+                except SafetyStop as exc:
+                    return early(Decision.SAFETY_STOP, str(exc), **seen)
             decision = Decision(int(self.rule.decide(last_mm, last_rad, initial_mm, moves)))
             if decision is not Decision.MOVE:
-                return stop(IterationRecord(moves, B, M, R, last_mm, last_deg, decision))
+                return stop(IterationRecord(moves, decision=decision, **seen))
+            if supervisor is not None:
+                try:
+                    supervisor.observe_residual(last_mm, moves)
+                except SafetyStop as exc:
+                    return early(Decision.SAFETY_STOP, str(exc), **seen)
             with np.errstate(over="ignore", invalid="ignore"):  # whatever comes out is checked
                 C = law.correction(self.X_est, R, self.gain)
                 B_next = law.next_command(B, C)
             try:
                 B_next = checks.check_pose(B_next, checks.COMMAND)
             except NotRigidError as exc:
-                return stop(
-                    IterationRecord(
-                        moves,
-                        B,
-                        M,
-                        R,
-                        last_mm,
-                        last_deg,
-                        Decision.BAD_COMMAND,
-                        checks.as_read(B_next),
-                        f"not sent: {exc}",
-                    )
+                return early(
+                    Decision.BAD_COMMAND,
+                    f"not sent: {exc}",
+                    T_base_tcp_next=checks.as_read(B_next),
+                    **seen,
                 )
+            if supervisor is not None:
+                try:
+                    supervisor.check_command(B, B_next, moves, _joints(robot))
+                except SafetyStop as exc:
+                    return early(
+                        Decision.SAFETY_STOP, f"not sent: {exc}", T_base_tcp_next=B_next, **seen
+                    )
+            record = IterationRecord(moves, decision=Decision.MOVE, T_base_tcp_next=B_next, **seen)
             try:
                 robot.move(B_next)
             except Unreachable as exc:
-                return stop(
-                    IterationRecord(
-                        moves, B, M, R, last_mm, last_deg, Decision.UNREACHABLE, B_next, str(exc)
-                    )
+                return early(Decision.UNREACHABLE, str(exc), T_base_tcp_next=B_next, **seen)
+            except RobotError as exc:
+                return early(
+                    Decision.ROBOT_ERROR, f"move: {exc}", T_base_tcp_next=B_next, **seen
                 )
-            records.append(
-                IterationRecord(moves, B, M, R, last_mm, last_deg, Decision.MOVE, B_next)
-            )
+            emit(record)
             moves += 1
+
+
+def _measure(tracker: Tracker) -> Measurement | None:
+    """The tracker's :class:`Measurement` (``measure()``), or ``measure_tool()`` wrapped."""
+    measure = getattr(tracker, "measure", None)
+    if callable(measure):
+        m = measure()
+        if m is None or isinstance(m, Measurement):
+            return m
+        return Measurement(m)  # a tracker whose measure() returns a bare matrix
+    T = tracker.measure_tool()
+    return None if T is None else Measurement(T)
+
+
+def _joints(robot: Robot) -> Array | None:
+    """The robot's current joints where it reports them (``joints()``), else ``None``."""
+    joints = getattr(robot, "joints", None)
+    if not callable(joints):
+        return None
+    try:
+        return np.asarray(joints(), dtype=np.float64)
+    except (RobotError, TypeError, ValueError):
+        return None

@@ -6,10 +6,31 @@ same two protocols, so :class:`~trackloop.targeting.loop.TargetingLoop` never kn
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """One tool measurement with what the tracker says of its quality.
+
+    ``T_tracker_tool`` (4, 4), mm; ``timestamp`` the tracker's own time of the (last) frame, s
+    (``None`` when the source has none); ``frames`` how many frames were averaged, with their
+    RMS spread about the mean (``spread_mm`` of the origin, ``spread_deg`` of the rotation;
+    ``None`` for one frame); ``markers`` the markers seen, where the source reports it;
+    ``source`` a device name for logs.
+    """
+
+    T_tracker_tool: NDArray[np.float64]
+    timestamp: float | None = None
+    frames: int = 1
+    spread_mm: float | None = None
+    spread_deg: float | None = None
+    markers: int | None = None
+    source: str = ""
 
 
 @runtime_checkable
@@ -35,5 +56,10 @@ class Tracker(Protocol):
 
     def measure_tool(self) -> NDArray[np.float64] | None:
         """``T_tracker_tool`` (4, 4) in mm, or ``None`` when there is no valid measurement
-        (markers out of view or out of the measurement volume)."""
+        (markers out of view or out of the measurement volume).
+
+        A tracker may also raise :class:`~trackloop.errors.NoMeasurement` with the reason (a
+        stale stream, a dropped link), and may offer ``measure() -> Measurement | None``, which
+        the loop then prefers, so that the supervisor sees the frame spread and marker count.
+        """
         ...

@@ -29,6 +29,8 @@ class Decision(IntEnum):
     BAD_MEASUREMENT = 6  # the tracker returned something that is not a rigid 4x4 pose
     BAD_ROBOT_POSE = 7  # the robot reported something that is not a rigid 4x4 pose
     BAD_COMMAND = 8  # the command computed is not a rigid 4x4 pose (a bug): never sent
+    SAFETY_STOP = 9  # the safety supervisor refused a command or stopped the session
+    ROBOT_ERROR = 10  # the robot link failed (timeout, error status, dropped connection)
 
     @property
     def label(self) -> str:
