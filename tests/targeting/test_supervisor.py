@@ -45,8 +45,6 @@ class RecordingRobot(IdealRobot):
         super().move(T_base_tcp)
 
 
-SENT: list[int] = []  # commands sent per example: the test below must exercise the robot
-
 FAULTS = ("none", "lost", "stale", "jump", "spread", "markers", "scaled", "nan")
 
 
@@ -112,7 +110,6 @@ def test_no_command_outside_a_limit_is_ever_sent(
     )
     _assert_every_command_within_limits(robot, LIMITS)
     assert len(robot.sent) <= res.iterations + 1
-    SENT.append(len(robot.sent))
     if res.stop_reason is Decision.SAFETY_STOP:
         assert sup.events and res.message.endswith(sup.events[-1].message)
         assert len(res.message.splitlines()) == 1
@@ -123,11 +120,24 @@ def test_no_command_outside_a_limit_is_ever_sent(
         assert any(c is not None and np.array_equal(cmd, c) for c in computed)
 
 
-def test_the_fault_sequences_do_move_the_robot():
-    """Guard against a vacuous property test: one in ten of its examples sends several commands."""
-    if not SENT:
-        pytest.skip("runs after test_no_command_outside_a_limit_is_ever_sent")
-    assert sum(n >= 2 for n in SENT) >= len(SENT) // 10 and max(SENT) >= 3
+def test_seeded_scenarios_send_many_commands_all_within_limits():
+    """The same property on 200 seeded scenarios, most of them moving the robot several times,
+    so that the limits are checked against real commands (not only against early stops)."""
+    rng = np.random.default_rng(7)
+    total = 0
+    for _ in range(200):
+        robot = RecordingRobot(np.eye(4), fail_on=int(rng.integers(3, 12)))
+        faults = list(rng.choice(("none",) * 60 + FAULTS[1:], size=12))
+        tracker = FaultyTracker(robot, faults, float(rng.uniform(5, 200)))
+        axis = rng.normal(size=3)
+        N = tf.make_pose(tf.rotation_about_axis(axis, np.radians(rng.uniform(0, 70))), [0, 0, 0])
+        target = tf.pose_from_rotvec(np.radians(rng.uniform(-3, 3, 3)), rng.uniform(-2.5, 2.5, 3))
+        TargetingLoop(tf.inverse(N), StopRule(max_iterations=30)).run(
+            robot, tracker, target, supervisor=Supervisor(LIMITS)
+        )
+        _assert_every_command_within_limits(robot, LIMITS)
+        total += len(robot.sent)
+    assert total >= 300, total  # 362 with this seed
 
 
 def test_each_gate_has_its_own_message():
