@@ -25,7 +25,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from trackloop.cli import bench, calibrate, reproduce, simulate
+    from trackloop.cli import bench, calibrate, replay, reproduce, simulate
 
     parser = _Parser(
         prog="trackloop",
@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(
         dest="command", metavar="COMMAND", title="commands", parser_class=_Parser
     )
-    for module in (simulate, reproduce, bench, calibrate):
+    for module in (simulate, reproduce, bench, calibrate, replay):
         module.register(sub)
     return parser
 

@@ -165,7 +165,10 @@ class TargetingLoop:
             measurement and residual and every command before it is sent, and can only refuse.
         on_record : callable, optional
             Called with each :class:`IterationRecord` as soon as it exists (a live display, a
-            session log), before the command in it is sent.
+            session log): a ``move`` record before its command is sent, so that a crash during
+            the move leaves it logged; a move the robot then refuses or fails is followed by a
+            record of the same iteration with that stop reason (``result.records`` keeps only
+            the latter).
 
         Returns
         -------
@@ -279,6 +282,8 @@ class TargetingLoop:
                         Decision.SAFETY_STOP, f"not sent: {exc}", T_base_tcp_next=B_next, **seen
                     )
             record = IterationRecord(moves, decision=Decision.MOVE, T_base_tcp_next=B_next, **seen)
+            if on_record is not None:
+                on_record(record)  # logged before it is sent: a crash mid-move leaves a trace
             try:
                 robot.move(B_next)
             except Unreachable as exc:
@@ -287,7 +292,7 @@ class TargetingLoop:
                 return early(
                     Decision.ROBOT_ERROR, f"move: {exc}", T_base_tcp_next=B_next, **seen
                 )
-            emit(record)
+            records.append(record)
             moves += 1
 
 
