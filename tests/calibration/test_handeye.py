@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation
 from trackloop.calibration import (
     CalibrationOptions,
     DegenerateCalibration,
+    ImplausibleCalibrationData,
     Method,
     PoseSamples,
     assess_motion_diversity,
@@ -280,7 +281,7 @@ def test_single_base_drf_pose_is_broadcast():
 # Noise (per component, Gaussian): tracker poses M_j and G_j 0.05 deg rotation and 0.1 mm
 # translation (Optotrak-class, 0.15 mm stated accuracy); robot B_j 0.05 mm translation. 20
 # samples turning up to 40 deg, tracker 2 m away (bench_scene). Over seeds 0-29 the largest
-# errors were: refined X 1.04 mm / 0.11 deg, Y 1.10 mm / 0.09 deg, residual RMS <= 1.16 mm;
+# errors were: refined X 1.19 mm / 0.10 deg, Y 1.08 mm / 0.09 deg, residual RMS <= 1.13 mm;
 # closed forms X <= 3.15 mm (Li; the others <= 1.53 mm) and <= 0.22 deg (Andreff), Y <= 2.13
 # mm / 0.19 deg. Bounds are about twice the worst over 30 seeds; the test runs 3 seeds.
 NOISE_SEEDS = (0, 1, 2)
@@ -433,32 +434,50 @@ def test_labels_appear_in_messages():
         calibrate(PoseSamples(B, M, G, labels))
 
 
-def test_swapped_samples_warned():
+def test_samples_out_of_sync_refused_and_warned_when_forced():
     _, _, samples = _noisy_samples(13)
     M = np.array(samples.T_tracker_tool)
     M[[4, 5]] = M[[5, 4]]  # two tracker samples out of order
-    cal = calibrate(PoseSamples(samples.T_base_tcp, M, samples.T_tracker_basedrf))
+    bad = PoseSamples(samples.T_base_tcp, M, samples.T_tracker_basedrf)
+    with pytest.raises(
+        ImplausibleCalibrationData, match=r"^inconsistent translations: .*rows out of sync"
+    ):
+        calibrate(bad)
+    cal = calibrate(bad, force=True)
+    assert any(w.startswith("forced: inconsistent translations") for w in cal.warnings)
     assert any("robot and tracker disagree" in w for w in cal.warnings)
     assert any("large residuals" in w for w in cal.warnings)
 
 
-def test_inverted_robot_poses_give_large_residual_warning():
+def test_inverted_robot_poses_refused_against_the_motions():
     _, _, B, G, M = bench_scene(np.random.default_rng(14), n=12)
-    cal = calibrate(PoseSamples(tf.inverse(B), M, G))  # T_tcp_base by mistake
+    bad = PoseSamples(tf.inverse(B), M, G)  # T_tcp_base by mistake
+    with pytest.raises(
+        ImplausibleCalibrationData,
+        match=r"^residuals too large for the motions: .*T_tcp_base instead of T_base_tcp",
+    ):
+        calibrate(bad)
+    cal = calibrate(bad, force=True)
     assert any("large residuals" in w and "not their inverses" in w for w in cal.warnings)
+    assert any(w.startswith("forced: residuals too large") for w in cal.warnings)
     assert cal.residual_mm.rms > 10.0
 
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"min_rotation_deg": 0.0}, "min_rotation_deg: expected a positive finite number"),
-        ({"min_rotation_deg": 200.0}, "min_rotation_deg: expected below 180"),
+        ({"min_rotation_deg": 0.0}, "min_rotation_deg: expected a positive number, got 0"),
+        ({"min_rotation_deg": 200.0}, "min_rotation_deg: expected a number below 180"),
         ({"min_axis_separation_deg": 95.0}, "min_axis_separation_deg: expected at most 90"),
         ({"rotation_weight_mm_per_rad": math.nan}, "rotation_weight_mm_per_rad: expected a"),
         ({"marginal_factor": 0.5}, "marginal_factor: expected a number >= 1"),
         ({"loss": "l2"}, "loss: expected one of linear, huber"),
-        ({"max_residual_rms_mm": True}, "max_residual_rms_mm: expected a positive finite"),
+        ({"max_residual_rms_mm": True}, "max_residual_rms_mm: expected a number, got True"),
+        ({"max_residual_fraction": -1.0}, "max_residual_fraction: expected a positive number"),
+        ({"max_pairs": 2.5}, "max_pairs: expected a whole number, got 2.5"),
+        ({"max_samples": 2}, "max_samples: expected a whole number >= 3, got 2"),
+        ({"swap_factor": 0.5}, "swap_factor: expected a number >= 1"),
+        ({"station_tol_deg": 90.0}, "station_tol_deg: expected a number below 90"),
     ],
 )
 def test_options_validated(kwargs, message):

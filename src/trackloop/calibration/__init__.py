@@ -5,9 +5,11 @@ and calibration file formats (see docs/calibration.md).
 """
 
 from trackloop.calibration.handeye import (
+    MAX_SAMPLES,
     Calibration,
     CalibrationOptions,
     DegenerateCalibration,
+    ImplausibleCalibrationData,
     Loss,
     Method,
     MotionDiversity,
@@ -17,6 +19,7 @@ from trackloop.calibration.handeye import (
     assess_motion_diversity,
     calibrate,
     calibration_residuals,
+    find_stations,
     opencv_method,
     parse_method,
     pose_error,
@@ -34,10 +37,12 @@ from trackloop.calibration.io import (
 )
 
 __all__ = [
+    "MAX_SAMPLES",
     "Calibration",
     "CalibrationFile",
     "CalibrationOptions",
     "DegenerateCalibration",
+    "ImplausibleCalibrationData",
     "Loss",
     "Method",
     "MotionDiversity",
@@ -47,6 +52,7 @@ __all__ = [
     "assess_motion_diversity",
     "calibrate",
     "calibration_residuals",
+    "find_stations",
     "opencv_method",
     "parse_method",
     "pose_error",

@@ -15,10 +15,12 @@ symbol     our name               what it is
 
 Inner frames cancel (``T_basedrf_tool = T_basedrf_base @ T_base_tcp @ T_tcp_tool``); mm and rad.
 
-:func:`calibrate` checks the data (count, rigidity, motion diversity), runs an OpenCV closed
-form (:func:`solve_closed_form`), refines ``X`` and ``Y`` jointly by nonlinear least squares
-(:func:`refine_calibration`) and checks the residuals. Every threshold is a field of
-:class:`CalibrationOptions`.
+:func:`calibrate` checks the data (count, rigidity, stations and duplicates, motion diversity,
+swapped columns, the screw invariant of the translations), runs an OpenCV closed form
+(:func:`solve_closed_form`), refines ``X`` and ``Y`` jointly by nonlinear least squares
+(:func:`refine_calibration`) and checks the residuals against the size of the motions. Every
+threshold is a field of :class:`CalibrationOptions`; data that look wrong in a typical way
+(metres, swapped or inverted poses) raise :class:`ImplausibleCalibrationData` unless forced.
 
 >>> import numpy as np
 >>> from trackloop.geometry import transforms as tf
@@ -45,19 +47,23 @@ from typing import Any, Literal, TypeAlias, get_args
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from trackloop.errors import InputError, TrackloopError
 from trackloop.geometry import transforms as tf
+from trackloop.validate import number, whole
 
 Array: TypeAlias = NDArray[np.float64]
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "MAX_SAMPLES",
     "Calibration",
     "CalibrationOptions",
     "DegenerateCalibration",
+    "ImplausibleCalibrationData",
     "Loss",
     "Method",
     "MotionDiversity",
@@ -67,6 +73,7 @@ __all__ = [
     "assess_motion_diversity",
     "calibrate",
     "calibration_residuals",
+    "find_stations",
     "opencv_method",
     "parse_method",
     "pose_error",
@@ -79,6 +86,10 @@ __all__ = [
 #: The fewest samples any solver accepts (OpenCV's own limit; two relative motions).
 MIN_SAMPLES = 3
 
+#: Default cap on the samples of one calibration (:attr:`CalibrationOptions.max_samples`).
+#: Measured on one core: 10^5 samples calibrate in a few seconds and well under 1 GB.
+MAX_SAMPLES = 100_000
+
 # OpenCV 5.1's Tsai keeps only pose pairs whose relative rotation theta has
 # 0.3 < 2 sin(theta/2) < 1.7 (about 17.3 deg to 116.4 deg; opencv PR 24897 for issue 24871) and
 # with fewer than two such pairs it logs "Not enough informative motions" and returns the
@@ -86,9 +97,33 @@ MIN_SAMPLES = 3
 _TSAI_MIN_DEG = math.degrees(2.0 * math.asin(0.15))
 _TSAI_MAX_DEG = math.degrees(2.0 * math.asin(0.85))
 
+# OpenCV's calibrateHandEye (Tsai, Park, Horaud, Andreff, Daniilidis) loops over all pairs of
+# samples: measured on 5.1.0 (one core) 20-67 s at 2,000 samples, ~0.2-0.5 s at 150.
+# solve_closed_form refuses more than this; calibrate passes a subset (max_hand_eye_samples).
+_HAND_EYE_SOLVER_MAX = 2_000
+
+# Unit ratios the screw check names when the two sides' translations differ by one of them.
+_UNIT_RATIOS: tuple[tuple[float, str], ...] = (
+    (1000.0, "metres"),
+    (25.4, "inches"),
+    (10.0, "centimetres"),
+)
+
 
 class DegenerateCalibration(InputError):
     """The pose samples cannot determine ``X`` and ``Y`` (too little or one-axis rotation)."""
+
+
+class ImplausibleCalibrationData(InputError):
+    """The pose samples look wrong in a typical way: one side in metres, the ``tcp_`` and
+    ``tool_`` columns swapped, inverted poses, a DRF that moved, rows out of sync.
+
+    The message names the likely cause. ``calibrate(..., force=True)`` (``trackloop calibrate
+    --force``) accepts such data; the message is then kept in :attr:`Calibration.warnings`.
+    """
+
+
+_FORCE_HINT = "if the data are right, force it (calibrate --force, or calibrate(..., force=True))"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -281,22 +316,26 @@ class PoseSamples:
             )
         names = ("T_base_tcp", "T_tracker_tool", "T_tracker_basedrf")
         bad = np.zeros(self.n, dtype=bool)
+        errs = []
         for name in names:  # batched screen; check_rigid below words the message
             arr = getattr(self, name)
             finite = np.isfinite(arr).all(axis=(-1, -2))
             err = tf.rigidity_error(np.where(finite[:, None, None], arr, 0.0))
             bad |= ~finite | (err > rigid_atol)
+            errs.append(err)
         for j in map(int, np.flatnonzero(bad)):
             for name in names:
                 tf.check_rigid(
                     getattr(self, name)[j], name=f"{self.describe(j)}: {name}", atol=rigid_atol
                 )
-        return PoseSamples(
-            tf.orthonormalize(self.T_base_tcp),
-            tf.orthonormalize(self.T_tracker_tool),
-            tf.orthonormalize(self.T_tracker_basedrf),
-            self.labels,
-        )
+        clean = []
+        for name, err in zip(names, errs, strict=True):
+            arr = np.array(getattr(self, name))
+            fix = err > 1e-14  # rigid to round-off already: left as it is (saves the SVDs)
+            if fix.any():
+                arr[fix] = tf.orthonormalize(arr[fix])
+            clean.append(arr)
+        return PoseSamples(clean[0], clean[1], clean[2], self.labels)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -304,24 +343,52 @@ class PoseSamples:
 # ---------------------------------------------------------------------------------------------
 
 
-def _is_number(v: object) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
 #: Robust loss of the refinement (``scipy.optimize.least_squares``'s names).
 Loss: TypeAlias = Literal["linear", "huber", "soft_l1", "cauchy", "arctan"]
+
+_POSITIVE_FIELDS = (
+    "min_rotation_deg",
+    "min_axis_separation_deg",
+    "max_motion_mismatch_deg",
+    "rotation_weight_mm_per_rad",
+    "loss_scale_mm",
+    "max_residual_rms_mm",
+    "max_residual_rms_deg",
+    "rigid_atol",
+    "station_tol_mm",
+    "station_tol_deg",
+    "max_screw_mismatch_mm",
+    "max_screw_mismatch_fraction",
+    "max_residual_fraction",
+    "max_base_distance_ratio",
+    "fixed_basedrf_mm",
+    "fixed_basedrf_deg",
+)
+_COUNT_FIELDS = (
+    ("max_samples", MIN_SAMPLES),
+    ("max_pairs", 1),
+    ("max_closed_form_samples", MIN_SAMPLES),
+    ("max_hand_eye_samples", MIN_SAMPLES),
+)
 
 
 @dataclass(frozen=True, slots=True)
 class CalibrationOptions:
     """Thresholds of the data checks and settings of the refinement.
 
+    Numbers may be Python or numpy scalars (``np.float32(2.0)``, ``np.int64(5)``); they are
+    stored as ``float`` / ``int``. The measurements quoted below are 76 draws of the digital
+    twin of the lab (``trackloop simulate-calibration``: KUKA LWR 4+, iiwa 14 or iiwa 7 with
+    the paper's kinematic errors; Optotrak or Polaris trackers 0.8-2 m away; 1-100 frames,
+    4-40 samples, 8-60° joint spread, every DRF design; see docs/calibration.md and
+    tests/calibration/test_data_checks.py).
+
     Parameters
     ----------
     min_rotation_deg
         A relative robot motion ``B_i⁻¹ B_j`` is informative when it rotates at least this
-        much; below it OpenCV's closed forms drift or fail silently (facts.md; opencv issues
-        24871, 17986, 20974). Refused when no motion reaches it.
+        much; below it OpenCV's closed forms drift or fail silently (opencv issues 24871,
+        17986, 20974). Refused when no motion reaches it.
     min_axis_separation_deg
         The rotation axes of the informative motions must be at least this far apart (as
         lines); rotations about one axis leave the translation of ``X`` along it undetermined.
@@ -347,6 +414,64 @@ class CalibrationOptions:
         Warn when the residual RMS of the solution exceeds these. With Optotrak-class noise
         (0.1-0.2 mm, a few hundredths of a degree per DRF) and 0.5-1 m between the DRFs the
         RMS is a few tenths of a mm; mistaken conventions or a moved DRF give tens to hundreds.
+        They are also the floor of the refusal below (motions too small to judge a fraction).
+    max_residual_fraction
+        Refuse (:class:`ImplausibleCalibrationData`) when the translation residual RMS exceeds
+        this fraction of the RMS spread of the TCP positions about their mean, or the rotation
+        residual RMS this fraction of the RMS rotation of the TCP about its mean orientation
+        (each at least ``max_residual_rms_mm`` / ``max_residual_rms_deg``). A residual is only
+        large or small against the motions that produced it: over 76 twin draws good data
+        stayed below 1.3 % (translation) and 2.2 % (rotation; 1 frame, 6 samples, 10° spread;
+        0.1-0.3 % with 100 frames), inverted robot or tracker poses gave 20-150 %, a DRF moved
+        by 3° mid-way 1-10 %. 0.1 (10 %) leaves a margin of about 5 below and 2 above.
+    max_screw_mismatch_mm, max_screw_mismatch_fraction
+        The screw invariant: a robot motion ``B_i⁻¹ B_j`` and the tracked one ``A_i⁻¹ A_j``
+        are conjugate (``A_i⁻¹ A_j = X⁻¹ B_i⁻¹ B_j X``), so their translations along their own
+        rotation axes are equal whatever ``X`` and ``Y`` (``t_A · k_A = t_B · k_B``). Over the
+        informative pairs (rotating at least ``min_rotation_deg``, at most 170° where the axis
+        sign is ill-defined) the RMS difference must stay below the larger of
+        ``max_screw_mismatch_mm`` and ``max_screw_mismatch_fraction`` times the RMS of the
+        larger side; else refused, naming metres (ratio ~1000), inches or centimetres when the
+        two sides differ by that ratio. Good twin data (76 draws): at most 5.5 mm (the worst
+        DRF design, 1 frame) and 4.6 % (0.2-0.5 mm with 100 frames); one side in metres ~100 %;
+        rows out of sync or mixed units 90-150 %.
+    swap_factor, fixed_basedrf_mm, fixed_basedrf_deg
+        With a base DRF that stays within ``fixed_basedrf_mm`` / ``fixed_basedrf_deg`` of
+        its median pose (a tracker that does not move), data with the ``tcp_`` and ``tool_``
+        columns swapped are *exactly* consistent with eq. 1 (``X' = X⁻¹``,
+        ``Y' = G⁻¹ Y⁻¹ G⁻¹``); only a physical prior tells. Both DRFs are seen by the same
+        tracker, so the tool DRF lies within robot size of the base DRF:
+        ``s_tool = median |t(M_j) - t(G_j)|`` is a distance in one frame, while
+        ``s_tcp = median |t(B_j) - t(G_j)|`` mixes the base and the tracker frames (about the
+        tracker's distance). Refused as swapped when ``s_tcp * swap_factor < s_tool``. Over
+        76 twin draws (trackers 0.8-2 m away) ``s_tcp / s_tool`` was 1.37-3.9 on good data
+        and 0.26-0.73 swapped: 2 refuses the swaps with the tracker 1.3 m or more away
+        (68 of 76) and leaves good data a margin of 1.4 at least (a Vicra 0.8 m away). A base
+        DRF that moves more than the gate makes swapped data inconsistent, which the screw and
+        residual checks refuse (measured from ~50 mm / 2° of tracker motion).
+    max_base_distance_ratio
+        The second prior, on the solution, under the same gate: the base DRF is on or near the
+        robot base, so ``|t(Y)|`` (base DRF to base) is below ``max_base_distance_ratio``
+        times the median distance of the base DRF from the tracker. Swapped columns give
+        ``Y' = G⁻¹ Y⁻¹ G⁻¹``, whose translation is of the order of that distance: on the twin
+        ``|t(Y)| / |t(G)|`` was 0.11-0.21 on good data and 1.15-1.28 swapped, catching the 8
+        swaps the first prior left (tracker 0.8 m away).
+    station_tol_mm, station_tol_deg
+        Samples whose robot poses are within both of these of a station's first sample belong
+        to that station (one robot pose measured again). Motion diversity and the screw check
+        are computed over stations, so repeated measurements neither dominate nor dilute them.
+        A robot's repeatability is 0.01-0.1 mm; distinct stations are tens of mm apart.
+    max_samples
+        Cap on the samples of one calibration, checked first (default :data:`MAX_SAMPLES`).
+    max_pairs
+        Relative motions (pairs of stations) examined by the diversity and screw checks: all
+        pairs while there are at most this many, else this many drawn with a fixed seed (the
+        same result on every run); bounds time and memory at any sample count.
+    max_closed_form_samples, max_hand_eye_samples
+        The closed form gets at most this many samples, evenly spaced over the file (the
+        refinement then uses all of them): robot-world methods (Shah, Li; linear in OpenCV,
+        ~3-5 s at 10^5) ``max_closed_form_samples``, hand-eye methods (OpenCV loops over all
+        pairs: quadratic, 20-67 s at 2,000 samples) ``max_hand_eye_samples``.
     rigid_atol
         Tolerance of the rigidity check of every input pose (:func:`tf.check_rigid`): passes
         float32 transport (~1e-7) and 6-decimal files (~1e-6), refuses scaled or garbled ones.
@@ -362,32 +487,44 @@ class CalibrationOptions:
     max_residual_rms_mm: float = 2.0
     max_residual_rms_deg: float = 1.0
     rigid_atol: float = 1e-4
+    max_residual_fraction: float = 0.1
+    max_screw_mismatch_mm: float = 5.0
+    max_screw_mismatch_fraction: float = 0.25
+    swap_factor: float = 2.0
+    max_base_distance_ratio: float = 1.0
+    fixed_basedrf_mm: float = 100.0
+    fixed_basedrf_deg: float = 5.0
+    station_tol_mm: float = 1.0
+    station_tol_deg: float = 0.5
+    max_samples: int = MAX_SAMPLES
+    max_pairs: int = 200_000
+    max_closed_form_samples: int = 2_000
+    max_hand_eye_samples: int = 150
 
     def __post_init__(self) -> None:
-        for name in (
-            "min_rotation_deg",
-            "min_axis_separation_deg",
-            "max_motion_mismatch_deg",
-            "rotation_weight_mm_per_rad",
-            "loss_scale_mm",
-            "max_residual_rms_mm",
-            "max_residual_rms_deg",
-            "rigid_atol",
-        ):
-            v = getattr(self, name)
-            if not _is_number(v) or v <= 0:
-                raise InputError(f"{name}: expected a positive finite number, got {v!r}")
+        for name in _POSITIVE_FIELDS:
+            object.__setattr__(self, name, number(getattr(self, name), name, positive=True))
+        for name, minimum in _COUNT_FIELDS:
+            object.__setattr__(self, name, whole(getattr(self, name), name, minimum=minimum))
         if self.min_rotation_deg >= 180.0:
-            raise InputError(f"min_rotation_deg: expected below 180, got {self.min_rotation_deg!r}")
+            raise InputError(
+                f"min_rotation_deg: expected a number below 180, got {self.min_rotation_deg:g}"
+            )
         if self.min_axis_separation_deg > 90.0:
             raise InputError(
                 "min_axis_separation_deg: expected at most 90 (axes are lines), got "
-                f"{self.min_axis_separation_deg!r}"
+                f"{self.min_axis_separation_deg:g}"
             )
-        if not _is_number(self.marginal_factor) or self.marginal_factor < 1.0:
+        if self.station_tol_deg >= 90.0:
             raise InputError(
-                f"marginal_factor: expected a number >= 1, got {self.marginal_factor!r}"
+                f"station_tol_deg: expected a number below 90, got {self.station_tol_deg:g}"
             )
+        factor = number(self.marginal_factor, "marginal_factor")
+        if factor < 1.0:
+            raise InputError(f"marginal_factor: expected a number >= 1, got {factor:g}")
+        object.__setattr__(self, "marginal_factor", factor)
+        if self.swap_factor < 1.0:
+            raise InputError(f"swap_factor: expected a number >= 1, got {self.swap_factor:g}")
         if self.loss not in get_args(Loss):
             choices = ", ".join(get_args(Loss))
             raise InputError(f"loss: expected one of {choices}, got {self.loss!r}")
@@ -415,14 +552,19 @@ class ResidualStats:
 
 @dataclass(frozen=True, slots=True)
 class MotionDiversity:
-    """How much the relative robot motions ``B_i⁻¹ B_j`` (all pairs i < j) rotate.
+    """How much the relative robot motions ``B_i⁻¹ B_j`` between stations rotate.
 
-    ``max_rotation_deg``: the largest relative rotation; ``n_informative_pairs``: pairs rotating
-    at least ``min_rotation_deg``; ``axis_separation_deg``: the largest angle between the
-    rotation axes (as lines, 0-90 deg) of two informative pairs, 0 with fewer than two;
-    ``max_angle_mismatch_deg``: the largest difference between the rotation angle of a robot
-    motion and of the tracked motion ``A_i⁻¹ A_j`` (0 on consistent data), between the samples
-    ``mismatch_samples`` (indices).
+    Samples are first grouped into *stations* (robot poses equal within
+    ``station_tol_mm`` / ``station_tol_deg``: one pose measured again); the pairs are pairs of
+    stations, all of them while there are at most ``max_pairs``, else that many drawn with a
+    fixed seed. ``n_pairs``: pairs examined; ``max_rotation_deg``: the largest relative
+    rotation; ``n_informative_pairs``: pairs rotating at least ``min_rotation_deg``;
+    ``axis_separation_deg``: the largest angle between the rotation axes (as lines, 0-90 deg) of
+    two informative pairs (exact over the 512 largest rotations, and a farthest-axis search over
+    all), 0 with fewer than two; ``max_angle_mismatch_deg``: the largest difference between the
+    rotation angle of a robot motion and of the tracked motion ``A_i⁻¹ A_j`` (0 on consistent
+    data), between the samples ``mismatch_samples`` (indices); ``n_stations``: the stations
+    (``None`` when read from a file written before it was recorded).
     """
 
     n_pairs: int
@@ -432,6 +574,7 @@ class MotionDiversity:
     max_angle_mismatch_deg: float
     mismatch_samples: tuple[int, int]
     min_rotation_deg: float
+    n_stations: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -533,12 +676,84 @@ def pose_error(T_est: ArrayLike, T_true: ArrayLike) -> tuple[float, float]:
     return float(tf.translation_norm(D)), float(tf.rotation_angle_deg(D))
 
 
+class _ResidualKernel:
+    """The per-sample residuals of eq. 1 for many candidate ``X``, ``Y`` on fixed samples.
+
+    Sample ``j``: the rotation vector (rad) of ``R_P^T R_A`` and ``t_A - t_P`` (mm), with
+    ``P = Y B_j X``. Rotations go through unit quaternions (w, x, y, z) computed once, stored
+    structure-of-arrays (``(4, n)``), so one evaluation is a few vector operations over the
+    samples (~10 ms at 10^5 samples, against ~90 ms through 4x4 products and
+    ``Rotation.from_matrix``): the refinement's finite-difference Jacobian evaluates it a few
+    hundred times. :meth:`stacked` returns ``(6, n)``: rotation vector over translation.
+    """
+
+    def __init__(self, A: Array, B: Array) -> None:
+        self.qA = np.ascontiguousarray(_quat(A[:, :3, :3]).T)
+        self.qB_conj = np.ascontiguousarray(_qconj(_quat(B[:, :3, :3])).T)
+        self.RB = np.ascontiguousarray(np.moveaxis(B[:, :3, :3], 0, -1))  # (3, 3, n)
+        self.tB = np.ascontiguousarray(B[:, :3, 3].T)
+        self.tA = np.ascontiguousarray(A[:, :3, 3].T)
+
+    def stacked(self, X: Array, Y: Array) -> Array:
+        qX, qY = _quat(X[:3, :3]), _quat(Y[:3, :3])
+        # R_P^T R_A = R_X^T R_B^T R_Y^T R_A: constants multiply from the left as 4x4 matrices.
+        q = _qleft(_qconj(qX)) @ _qmul_soa(self.qB_conj, _qleft(_qconj(qY)) @ self.qA)
+        t = X[:3, 3]
+        RBt = self.RB[:, 0] * t[0] + self.RB[:, 1] * t[1] + self.RB[:, 2] * t[2] + self.tB
+        out = np.empty((6, self.tA.shape[1]))
+        out[:3] = _qlog_soa(q)
+        out[3:] = self.tA - (Y[:3, :3] @ RBt + Y[:3, 3:4])
+        return out
+
+    def __call__(self, X: Array, Y: Array) -> tuple[Array, Array]:
+        r = self.stacked(X, Y)
+        return np.ascontiguousarray(r[:3].T), np.ascontiguousarray(r[3:].T)
+
+
+def _quat(R: Array) -> Array:
+    """Unit quaternions (w, x, y, z), shape (..., 4), of rotation matrices (..., 3, 3)."""
+    R = np.asarray(R, dtype=np.float64)
+    xyzw = np.asarray(Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat(), dtype=np.float64)
+    return np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1).reshape(*R.shape[:-2], 4)
+
+
+def _qconj(q: Array) -> Array:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _qleft(a: Array) -> Array:
+    """The 4x4 matrix ``L`` with ``L @ b = a ⊗ b`` for quaternions (w, x, y, z)."""
+    w, x, y, z = a
+    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+
+
+def _qmul_soa(a: Array, b: Array) -> Array:
+    """Hamilton products of quaternions stored (4, n)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[0] = aw * bw - ax * bx - ay * by - az * bz
+    out[1] = aw * bx + ax * bw + ay * bz - az * by
+    out[2] = aw * by - ax * bz + ay * bw + az * bx
+    out[3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
+
+
+def _qlog_soa(q: Array) -> Array:
+    """Rotation vectors (3, n) (rad, angle in [0, pi]) of unit quaternions (4, n)."""
+    w = np.abs(q[0])
+    v = q[1:] * np.where(q[0] < 0.0, -1.0, 1.0)
+    s = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    # angle / s -> 2 / w as s -> 0 (w -> 1): no division by a vanishing sine.
+    small = s <= 1e-12
+    scale = 2.0 * np.arctan2(s, w) / np.where(small, 1.0, s)
+    scale[small] = 2.0 / w[small]
+    return np.asarray(v * scale, dtype=np.float64)
+
+
 def _residual_vectors(A: Array, B: Array, X: Array, Y: Array) -> tuple[Array, Array]:
     """Rotation vectors (rad) of ``R_P^T R_A`` and ``t_A - t_P`` (mm), with ``P = Y B X``."""
-    P = Y @ B @ X
-    dR = np.swapaxes(P[:, :3, :3], -1, -2) @ A[:, :3, :3]
-    rv = Rotation.from_matrix(dR).as_rotvec()
-    return np.asarray(rv, dtype=np.float64), A[:, :3, 3] - P[:, :3, 3]
+    return _ResidualKernel(A, B)(X, Y)
 
 
 def calibration_residuals(
@@ -551,58 +766,230 @@ def calibration_residuals(
     """
     X = np.asarray(T_tcp_tool, dtype=np.float64)
     Y = np.asarray(T_basedrf_base, dtype=np.float64)
-    rv, dt = _residual_vectors(samples.T_basedrf_tool, samples.T_base_tcp, X, Y)
+    rv, dt = _residual_vectors(samples.T_basedrf_tool, np.asarray(samples.T_base_tcp), X, Y)
     mm = np.linalg.norm(dt, axis=-1)
     deg = np.degrees(np.linalg.norm(rv, axis=-1))
     return np.asarray(mm, dtype=np.float64), np.asarray(deg, dtype=np.float64)
 
 
 # ---------------------------------------------------------------------------------------------
+# Stations, duplicates and the relative motions
+# ---------------------------------------------------------------------------------------------
+
+# Axis separation is exact among the informative pairs with the largest rotations, up to this
+# many (a 512 x 512 table), and searched linearly (farthest axis) over all of them.
+_MAX_AXES = 512
+# Seed of the draw of station pairs when there are more than max_pairs: the same every run.
+_PAIR_SEED = 20140101
+# Neighbours asked of the k-d tree at once when grouping stations.
+_STATION_K = 8
+# Above this relative rotation the sign of the axis (and of t·k) flips with noise near 180°.
+_SCREW_MAX_DEG = 170.0
+
+
+def _rows12(T: Array) -> Array:
+    """The top three rows of each pose, flattened: (n, 12), row-major."""
+    return np.ascontiguousarray(T[:, :3, :]).reshape(T.shape[0], 12)
+
+
+def find_stations(
+    T_base_tcp: ArrayLike, tol_mm: float = 1.0, tol_deg: float = 0.5
+) -> NDArray[np.intp]:
+    """The station of every sample: robot poses within ``tol_mm`` and ``tol_deg`` are one.
+
+    A sample joins the station of the first earlier sample (the station's *leader*) whose
+    robot pose is within both tolerances of its own, else it starts a station. Stations are
+    numbered 0, 1, ... in the order of their first sample. Exact copies are merged first
+    (``numpy.unique``); the rest goes through k-d trees on the translation (mm / ``tol_mm``)
+    and on translation and rotation (scaled so that each tolerance is one unit), so the cost is
+    about linear in the samples (0.5-1.5 s at 10^5, whether all distinct, 25 stations of 4,000,
+    pairs, or one TCP point with distinct rotations).
+
+    Parameters
+    ----------
+    T_base_tcp : array_like, shape (n, 4, 4)
+        Robot poses, mm.
+    tol_mm, tol_deg : float
+        Largest translation (mm) and rotation angle (degrees) between a leader and a sample
+        of its station.
+
+    Returns
+    -------
+    ndarray of intp, shape (n,)
+    """
+    T = _pose_stack(T_base_tcp, "T_base_tcp")
+    tol_mm = number(tol_mm, "tol_mm", positive=True)
+    tol_rad = math.radians(number(tol_deg, "tol_deg", positive=True, below=90.0))
+    n = T.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.intp)
+    uniq, first, inv = np.unique(_rows12(T), axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")  # unique poses in order of first appearance
+    P = uniq[order]
+    rank = np.empty(len(order), dtype=np.intp)
+    rank[order] = np.arange(len(order))
+    t = P[:, [3, 7, 11]]
+    R = P[:, [0, 1, 2, 4, 5, 6, 8, 9, 10]]
+    chord = 2.0 * math.sqrt(2.0) * math.sin(tol_rad / 2.0)  # |R1 - R2|_F at tol_deg apart
+    u = P.shape[0]
+    leader = np.arange(u, dtype=np.intp)
+    if u > 1:
+        # A pose with no other within tol_mm (a 3-d tree: fast) is a station of its own. The
+        # tree gets each translation once (k-d trees degrade to n^2 on many equal points).
+        tu, t_inv, t_count = np.unique(t, axis=0, return_inverse=True, return_counts=True)
+        crowded = t_count > 1
+        if tu.shape[0] > 1:
+            dist = np.asarray(cKDTree(tu / tol_mm).query(tu / tol_mm, k=2)[0])
+            crowded |= dist[:, 1] <= 1.0 + 1e-9
+        near = np.flatnonzero(crowded[t_inv.ravel()])
+        if near.size > 1:
+            # The others in a 7-d tree of translation and quaternion (w >= 0), scaled so that
+            # each tolerance is one unit: two poses within both are at most sqrt 2 apart (a
+            # superset; the exact test follows). Again, one with nothing that near is alone.
+            q = _quat(R[near].reshape(-1, 3, 3))
+            q = np.where(q[:, :1] < 0.0, -q, q)
+            feat = np.hstack([t[near] / tol_mm, q / (2.0 * math.sin(tol_rad / 4.0))])
+            radius = math.sqrt(2.0) * (1.0 + 1e-9)
+            tree = cKDTree(feat)
+            # The 8 nearest within the radius: the whole neighbourhood when fewer (most poses
+            # of a sparse set), else asked again for all of it below.
+            dk_, ik_ = tree.query(feat, k=_STATION_K, distance_upper_bound=radius)
+            dk, ik = np.asarray(dk_), np.asarray(ik_, dtype=np.intp)
+            complete = np.isinf(dk[:, -1])
+            assigned = np.isinf(dk[:, 1])
+            # The exact test for those neighbours, all at once.
+            found = np.isfinite(dk)
+            nb = np.where(found, ik, 0)
+            tn, Rn = t[near], R[near]
+            within = (
+                found
+                & (np.linalg.norm(tn[nb] - tn[:, None], axis=2) <= tol_mm)
+                & (np.linalg.norm(Rn[nb] - Rn[:, None], axis=2) <= chord)
+            )
+            # Leaders in order, each taking the unassigned poses within both tolerances.
+            for a in np.flatnonzero(~assigned):
+                if assigned[a]:
+                    continue
+                if complete[a]:
+                    members = nb[a][within[a]]
+                else:
+                    cand = np.asarray(tree.query_ball_point(feat[a], radius), dtype=np.intp)
+                    members = cand[
+                        (np.linalg.norm(tn[cand] - tn[a], axis=1) <= tol_mm)
+                        & (np.linalg.norm(Rn[cand] - Rn[a], axis=1) <= chord)
+                    ]
+                members = members[~assigned[members]]
+                leader[near[members]] = near[a]
+                assigned[members] = True
+    per_sample = leader[rank[inv.ravel()]]
+    _, station = np.unique(per_sample, return_inverse=True)  # leaders in appearance order
+    return np.asarray(station.ravel(), dtype=np.intp)
+
+
+def _duplicate_rows(samples: PoseSamples) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Samples whose three poses equal an earlier sample's exactly, and that earlier sample."""
+    B = _rows12(np.asarray(samples.T_base_tcp))
+    _, b_inv, b_count = np.unique(B, axis=0, return_inverse=True, return_counts=True)
+    cand = np.flatnonzero(b_count[b_inv.ravel()] > 1)  # only equal robot poses can be copies
+    if cand.size == 0:
+        return cand, cand
+    rows = np.hstack(
+        [
+            B[cand],
+            _rows12(np.asarray(samples.T_tracker_tool)[cand]),
+            _rows12(np.asarray(samples.T_tracker_basedrf)[cand]),
+        ]
+    )
+    _, first, inv = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    source = cand[first[inv.ravel()]]
+    dup = source != cand
+    return cand[dup], source[dup]
+
+
+def _station_pairs(m: int, max_pairs: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Pairs ``i < j`` of ``m`` stations: all, or ``max_pairs`` drawn with a fixed seed."""
+    if m < 2:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    if m * (m - 1) // 2 <= max_pairs:
+        i, j = np.triu_indices(m, k=1)
+        return i.astype(np.intp), j.astype(np.intp)
+    rng = np.random.default_rng(_PAIR_SEED)
+    i = rng.integers(0, m, max_pairs)
+    j = rng.integers(0, m - 1, max_pairs)
+    j = j + (j >= i)  # uniform over j != i
+    return np.minimum(i, j).astype(np.intp), np.maximum(i, j).astype(np.intp)
+
+
+def _relative(T: Array, i: NDArray[np.intp], j: NDArray[np.intp]) -> tuple[Array, Array]:
+    """Rotation vectors (rad) and translations (mm) of ``T_i⁻¹ T_j``."""
+    Ri = T[i, :3, :3]
+    R = np.swapaxes(Ri, -1, -2) @ T[j, :3, :3]
+    t = np.einsum("nji,nj->ni", Ri, T[j, :3, 3] - T[i, :3, 3])
+    rv = np.asarray(Rotation.from_matrix(R).as_rotvec(), dtype=np.float64).reshape(-1, 3)
+    return rv, np.asarray(t, dtype=np.float64)
+
+
+@dataclass(frozen=True, eq=False)
+class _Motions:
+    """Relative motions between pairs of stations (their first samples ``i``, ``j``)."""
+
+    n_stations: int
+    i: NDArray[np.intp]
+    j: NDArray[np.intp]
+    rv_b: Array
+    t_b: Array
+    rv_a: Array
+    t_a: Array
+
+
+def _motions(samples: PoseSamples, tol_mm: float, tol_deg: float, max_pairs: int) -> _Motions:
+    B = np.asarray(samples.T_base_tcp)
+    station = find_stations(B, tol_mm, tol_deg)
+    m = int(station.max()) + 1 if station.size else 0
+    first = np.full(m, samples.n, dtype=np.intp)
+    np.minimum.at(first, station, np.arange(samples.n, dtype=np.intp))
+    si, sj = _station_pairs(m, max_pairs)
+    i, j = first[si], first[sj]
+    rv_b, t_b = _relative(B, i, j)
+    rv_a, t_a = _relative(samples.T_basedrf_tool, i, j)
+    return _Motions(m, i, j, rv_b, t_b, rv_a, t_a)
+
+
+# ---------------------------------------------------------------------------------------------
 # Motion diversity
 # ---------------------------------------------------------------------------------------------
 
-# Axis separation is the largest angle between two lines out of up to this many informative
-# pairs (the largest rotations); bounds the pairwise table at 512 x 512.
-_MAX_AXES = 512
-
-
-def _pair_rotvecs(T: Array) -> tuple[Array, NDArray[np.intp], NDArray[np.intp]]:
-    """Rotation vectors (rad) of ``T_i⁻¹ T_j`` for all pairs ``i < j``, with ``i`` and ``j``."""
-    n = T.shape[0]
-    i, j = np.triu_indices(n, k=1)
-    R = np.swapaxes(T[i, :3, :3], -1, -2) @ T[j, :3, :3]
-    rv = np.asarray(Rotation.from_matrix(R).as_rotvec(), dtype=np.float64)
-    return rv, i, j
-
 
 def _axis_separation_deg(rv: Array) -> float:
-    """Largest angle (deg, 0-90) between the axes (as lines) of rotation vectors (k, 3)."""
+    """Largest angle (deg, 0-90) between the axes (as lines) of rotation vectors (k, 3).
+
+    Exact over the ``_MAX_AXES`` largest rotations; over all of them, a farthest-axis search
+    (from the largest rotation's axis to the axis farthest from it, three times), linear in
+    ``k``. Both are lower bounds of the true largest angle and the search is within a factor
+    two of it, so the result never overstates the diversity.
+    """
     if rv.shape[0] < 2:
         return 0.0
     ang = np.linalg.norm(rv, axis=-1)
-    if rv.shape[0] > _MAX_AXES:
-        rv, ang = rv[np.argsort(ang)[-_MAX_AXES:]], ang[np.argsort(ang)[-_MAX_AXES:]]
     axes = rv / ang[:, None]
-    c = np.abs(axes @ axes.T).min()
+    top = np.argsort(ang)[-_MAX_AXES:]
+    c = float(np.abs(axes[top] @ axes[top].T).min())
+    ref = axes[int(np.argmax(ang))]
+    for _ in range(3):
+        cos = np.abs(axes @ ref)
+        k = int(np.argmin(cos))
+        c = min(c, float(cos[k]))
+        ref = axes[k]
     return float(np.degrees(np.arccos(np.clip(c, 0.0, 1.0))))
 
 
-def assess_motion_diversity(
-    samples: PoseSamples, min_rotation_deg: float = 10.0
-) -> MotionDiversity:
-    """Diagnostics of the relative motions between every pair of samples.
-
-    The robot's relative motion ``B_i⁻¹ B_j`` and the tracked one ``A_i⁻¹ A_j`` are conjugate
-    under eq. 1 (``A_i⁻¹ A_j = X⁻¹ (B_i⁻¹ B_j) X``): same rotation angle, axes related by ``X``.
-    ``X`` and ``Y`` are determined when two of these motions rotate about non-parallel axes
-    (Tsai and Lenz 1989; OpenCV's documentation of ``calibrateHandEye``).
-    """
-    if samples.n < 2:
-        return MotionDiversity(0, 0.0, 0, 0.0, 0.0, (0, 0), float(min_rotation_deg))
-    rv_b, i, j = _pair_rotvecs(np.asarray(samples.T_base_tcp))
-    rv_a, _, _ = _pair_rotvecs(samples.T_basedrf_tool)
-    ang_b = np.degrees(np.linalg.norm(rv_b, axis=-1))
-    ang_a = np.degrees(np.linalg.norm(rv_a, axis=-1))
+def _diversity(mo: _Motions, min_rotation_deg: float) -> MotionDiversity:
+    if mo.i.size == 0:
+        return MotionDiversity(
+            0, 0.0, 0, 0.0, 0.0, (0, 0), float(min_rotation_deg), n_stations=mo.n_stations
+        )
+    ang_b = np.degrees(np.linalg.norm(mo.rv_b, axis=-1))
+    ang_a = np.degrees(np.linalg.norm(mo.rv_a, axis=-1))
     mismatch = np.abs(ang_a - ang_b)
     k = int(np.argmax(mismatch))
     informative = ang_b >= min_rotation_deg
@@ -610,28 +997,60 @@ def assess_motion_diversity(
         n_pairs=int(ang_b.size),
         max_rotation_deg=float(ang_b.max()),
         n_informative_pairs=int(informative.sum()),
-        axis_separation_deg=_axis_separation_deg(rv_b[informative]),
+        axis_separation_deg=_axis_separation_deg(mo.rv_b[informative]),
         max_angle_mismatch_deg=float(mismatch[k]),
-        mismatch_samples=(int(i[k]), int(j[k])),
+        mismatch_samples=(int(mo.i[k]), int(mo.j[k])),
         min_rotation_deg=float(min_rotation_deg),
+        n_stations=mo.n_stations,
     )
 
 
+def assess_motion_diversity(
+    samples: PoseSamples,
+    min_rotation_deg: float = 10.0,
+    *,
+    station_tol_mm: float = 1.0,
+    station_tol_deg: float = 0.5,
+    max_pairs: int = 200_000,
+) -> MotionDiversity:
+    """Diagnostics of the relative motions between the stations of the samples.
+
+    The robot's relative motion ``B_i⁻¹ B_j`` and the tracked one ``A_i⁻¹ A_j`` are conjugate
+    under eq. 1 (``A_i⁻¹ A_j = X⁻¹ (B_i⁻¹ B_j) X``): same rotation angle, axes related by ``X``.
+    ``X`` and ``Y`` are determined when two of these motions rotate about non-parallel axes
+    (Tsai and Lenz 1989; OpenCV's documentation of ``calibrateHandEye``). Samples are grouped
+    into stations first (:func:`find_stations`; one sample stands for each) and at most
+    ``max_pairs`` pairs of stations are examined (see :class:`MotionDiversity`).
+    """
+    mo = _motions(
+        samples, station_tol_mm, station_tol_deg, whole(max_pairs, "max_pairs", minimum=1)
+    )
+    return _diversity(mo, min_rotation_deg)
+
+
+def _station_note(d: MotionDiversity, n: int) -> str:
+    if d.n_stations is None or d.n_stations == n:
+        return ""
+    return f" (the {n:,} samples are at {d.n_stations:,} distinct robot poses)"
+
+
 def _check_diversity(
-    samples: PoseSamples, options: CalibrationOptions
+    samples: PoseSamples, mo: _Motions, options: CalibrationOptions
 ) -> tuple[MotionDiversity, list[str]]:
-    d = assess_motion_diversity(samples, options.min_rotation_deg)
+    d = _diversity(mo, options.min_rotation_deg)
     advice = "include movements around at least 2 different rotation axes"
+    note = _station_note(d, samples.n)
     if d.n_informative_pairs == 0:
         raise DegenerateCalibration(
             f"{advice}; largest relative rotation is {d.max_rotation_deg:.1f}° "
-            f"(need at least {options.min_rotation_deg:g}°)"
+            f"(need at least {options.min_rotation_deg:g}°){note}"
         )
     if d.axis_separation_deg < options.min_axis_separation_deg:
         raise DegenerateCalibration(
-            f"{advice}; the {d.n_informative_pairs} relative rotations of at least "
+            f"{advice}; the {d.n_informative_pairs:,} relative rotations of at least "
             f"{options.min_rotation_deg:g}° are all about one axis (at most "
             f"{d.axis_separation_deg:.1f}° apart, need {options.min_axis_separation_deg:g}°)"
+            f"{note}"
         )
     warnings: list[str] = []
     f = options.marginal_factor
@@ -658,16 +1077,178 @@ def _check_diversity(
     return d, warnings
 
 
+def _duplicates_warning(samples: PoseSamples) -> str | None:
+    dup, src = _duplicate_rows(samples)
+    if dup.size == 0:
+        return None
+    shown = ", ".join(
+        f"{samples.describe(int(d))} = {samples.describe(int(s))}"
+        for d, s in zip(dup[:3], src[:3], strict=True)
+    )
+    more = f" and {dup.size - 3:,} more" if dup.size > 3 else ""
+    return (
+        f"{dup.size:,} duplicated sample(s): all three poses equal an earlier sample's exactly "
+        f"({shown}{more}); copied rows? a new measurement at the same robot pose still differs "
+        "in the tracker's noise"
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Plausibility: units, swapped columns, residuals against the motions
+# ---------------------------------------------------------------------------------------------
+
+
+def _rms(v: Array) -> float:
+    return float(np.sqrt(np.mean(np.square(v)))) if v.size else 0.0
+
+
+def _screw_check(mo: _Motions, options: CalibrationOptions) -> str | None:
+    """The translation along the rotation axis is invariant under conjugation by ``X``."""
+    ang_b = np.linalg.norm(mo.rv_b, axis=-1)
+    ang_a = np.linalg.norm(mo.rv_a, axis=-1)
+    lo, hi = math.radians(options.min_rotation_deg), math.radians(_SCREW_MAX_DEG)
+    use = (ang_b >= lo) & (ang_b <= hi) & (ang_a > 1e-9) & (ang_a <= math.radians(175.0))
+    if int(use.sum()) < 2:
+        return None
+    d_b = np.sum(mo.t_b[use] * mo.rv_b[use], axis=1) / ang_b[use]
+    d_a = np.sum(mo.t_a[use] * mo.rv_a[use], axis=1) / ang_a[use]
+    e, r_a, r_b = _rms(d_a - d_b), _rms(d_a), _rms(d_b)
+    limit = max(options.max_screw_mismatch_mm, options.max_screw_mismatch_fraction * max(r_a, r_b))
+    if e <= limit:
+        return None
+    n = int(use.sum())
+    what = (
+        f"along the rotation axes of {n:,} relative motions the robot's TCP moves "
+        f"{r_b:.3g} mm RMS and the tool DRF {r_a:.3g} mm"
+    )
+    sbb = float(np.sum(d_b * d_b))
+    if sbb > 0.0:
+        s = float(np.sum(d_a * d_b)) / sbb
+        fits = s > 0.0 and _rms(d_a - s * d_b) <= options.max_screw_mismatch_fraction * r_a
+        for ratio, unit in _UNIT_RATIOS if fits else ():
+            if abs(math.log(s / ratio)) < math.log(1.25):
+                return (
+                    f"inconsistent units: robot translations look {ratio:g}× smaller than the "
+                    f"tracker's: T_base_tcp in {unit}? (expected mm; {what}, ratio {s:.4g})"
+                )
+            if abs(math.log(s * ratio)) < math.log(1.25):
+                return (
+                    f"inconsistent units: tracker translations look {ratio:g}× smaller than "
+                    f"the robot's: T_tracker_tool and T_tracker_basedrf in {unit}? (expected "
+                    f"mm; {what}, ratio {s:.4g})"
+                )
+    return (
+        "inconsistent translations: a robot motion and the tracked one must translate equally "
+        "along their rotation axis whatever X and Y (t_A·k_A = t_B·k_B), but they differ by "
+        f"{e:.3g} mm RMS ({what}; refused above {limit:.3g} mm, the larger of "
+        f"{options.max_screw_mismatch_mm:g} mm and {options.max_screw_mismatch_fraction:.0%} "
+        "of the larger side); likely mixed units between rows, rows out of sync (tracker "
+        "samples not taken at their robot poses), a DRF that moved on its mount, or poses "
+        "that are not T_base_tcp, T_tracker_tool, T_tracker_basedrf"
+    )
+
+
+def _fixed_base_drf(samples: PoseSamples, options: CalibrationOptions) -> bool:
+    """A base DRF is given (not the identity) and stays within the fixed-base-DRF gate: the
+    case where swapped ``tcp_`` / ``tool_`` columns are consistent with eq. 1."""
+    G = np.asarray(samples.T_tracker_basedrf)
+    if np.allclose(G, np.eye(4), rtol=0.0, atol=1e-9):
+        return False  # no base DRF: the tracker frame stands for it, nothing to compare with
+    tG = G[:, :3, 3]
+    moved_mm = float(np.linalg.norm(tG - np.median(tG, axis=0), axis=1).max())
+    R_mean = tf.project_to_so3(G[:, :3, :3].mean(axis=0))
+    moved_deg = float(
+        np.degrees(
+            Rotation.from_matrix(np.swapaxes(G[:, :3, :3], -1, -2) @ R_mean).magnitude()
+        ).max()
+    )
+    # A moving tracker makes swapped columns inconsistent: the other checks see it.
+    return moved_mm <= options.fixed_basedrf_mm and moved_deg <= options.fixed_basedrf_deg
+
+
+def _base_distance_check(samples: PoseSamples, Y: Array, options: CalibrationOptions) -> str | None:
+    """The second prior, on the solution: the base DRF is nearer the robot base than the
+    tracker is to it. Swapped columns give ``Y' = G⁻¹ Y⁻¹ G⁻¹`` (an inverted base DRF
+    ``G² Y``), whose translation is of the order of the tracker's distance."""
+    if not _fixed_base_drf(samples, options):
+        return None
+    d = float(np.median(np.linalg.norm(np.asarray(samples.T_tracker_basedrf)[:, :3, 3], axis=1)))
+    y = float(np.linalg.norm(Y[:3, 3]))
+    if y <= options.max_base_distance_ratio * d:
+        return None
+    return (
+        "tcp_ and tool_ columns look swapped, or T_tracker_basedrf inverted: the solution puts "
+        f"the robot base {y:,.0f} mm from the base DRF, farther than the tracker is from it "
+        f"({d:,.0f} mm; refused above {options.max_base_distance_ratio:g}× that), but the base "
+        "DRF sits on or near the robot base; check that tcp_ / T_base_tcp holds the robot "
+        "controller's pose, tool_ / T_tracker_tool the tracker's, and basedrf_ "
+        "T_tracker_basedrf (not T_basedrf_tracker)"
+    )
+
+
+def _swap_check(samples: PoseSamples, options: CalibrationOptions) -> str | None:
+    """The physical prior that tells swapped ``tcp_`` / ``tool_`` columns (see the options)."""
+    if not _fixed_base_drf(samples, options):
+        return None
+    tG = np.asarray(samples.T_tracker_basedrf)[:, :3, 3]
+    s_tool = float(
+        np.median(np.linalg.norm(np.asarray(samples.T_tracker_tool)[:, :3, 3] - tG, axis=1))
+    )
+    s_tcp = float(np.median(np.linalg.norm(np.asarray(samples.T_base_tcp)[:, :3, 3] - tG, axis=1)))
+    if s_tcp * options.swap_factor >= s_tool:
+        return None
+    return (
+        "tcp_ and tool_ columns look swapped: the tool DRF and the base DRF are seen by the same "
+        "tracker, so T_tracker_tool should lie within robot size of T_tracker_basedrf, but "
+        f"T_base_tcp is closer to it (median {s_tcp:,.0f} mm against {s_tool:,.0f} mm for "
+        f"T_tracker_tool; refused when more than {options.swap_factor:g}× closer); check that "
+        "tcp_ / T_base_tcp holds the robot controller's pose and tool_ / T_tracker_tool the "
+        "tracker's"
+    )
+
+
+def _spread(B: Array) -> tuple[float, float]:
+    """RMS distance (mm) of the TCP positions from their mean, and RMS angle (deg) of the TCP
+    orientations from their chordal mean."""
+    t = B[:, :3, 3]
+    mm = _rms(np.linalg.norm(t - t.mean(axis=0), axis=1))
+    R_mean = tf.project_to_so3(B[:, :3, :3].mean(axis=0))
+    ang = Rotation.from_matrix(np.swapaxes(B[:, :3, :3], -1, -2) @ R_mean).magnitude()
+    return mm, math.degrees(_rms(np.asarray(ang, dtype=np.float64)))
+
+
+def _residual_check(
+    samples: PoseSamples, mm: Array, deg: Array, options: CalibrationOptions
+) -> str | None:
+    spread_mm, spread_deg = _spread(np.asarray(samples.T_base_tcp))
+    f = options.max_residual_fraction
+    lim_mm = max(options.max_residual_rms_mm, f * spread_mm)
+    lim_deg = max(options.max_residual_rms_deg, f * spread_deg)
+    rms_mm, rms_deg = _rms(mm), _rms(deg)
+    if rms_mm <= lim_mm and rms_deg <= lim_deg:
+        return None
+    worst = int(np.argmax(mm / lim_mm + deg / lim_deg))
+    return (
+        f"residuals too large for the motions: RMS {rms_mm:.3g} mm / {rms_deg:.3g}° against a "
+        f"TCP spread of {spread_mm:.3g} mm / {spread_deg:.3g}° RMS (refused above {f:.0%} of "
+        f"it, and above {options.max_residual_rms_mm:g} mm / {options.max_residual_rms_deg:g}°"
+        f"), worst {samples.describe(worst)} with {mm[worst]:.3g} mm / {deg[worst]:.3g}°; likely "
+        "inverted poses (T_tcp_base instead of T_base_tcp, T_tool_tracker instead of "
+        "T_tracker_tool), a DRF that moved on its mount, or rows out of sync"
+    )
+
+
 def _check_tsai(samples: PoseSamples, options: CalibrationOptions) -> None:
-    rv, _, _ = _pair_rotvecs(np.asarray(samples.T_base_tcp))
+    i, j = np.triu_indices(samples.n, k=1)
+    rv, _ = _relative(np.asarray(samples.T_base_tcp), i.astype(np.intp), j.astype(np.intp))
     ang = np.degrees(np.linalg.norm(rv, axis=-1))
     usable = (ang > _TSAI_MIN_DEG) & (ang < _TSAI_MAX_DEG)
     if _axis_separation_deg(rv[usable]) < options.min_axis_separation_deg:
         raise DegenerateCalibration(
             "include movements around at least 2 different rotation axes; method tsai "
             f"(OpenCV) uses only relative rotations between {_TSAI_MIN_DEG:.1f}° and "
-            f"{_TSAI_MAX_DEG:.1f}° and {int(usable.sum())} of {ang.size} pairs qualify without "
-            "two axes at least "
+            f"{_TSAI_MAX_DEG:.1f}° and {int(usable.sum()):,} of {ang.size:,} pairs qualify "
+            "without two axes at least "
             f"{options.min_axis_separation_deg:g}° apart; choose another method (shah)"
         )
 
@@ -768,10 +1349,15 @@ def solve_closed_form(
     the diversity :func:`calibrate` requires every method returns the exact ``X``, ``Y`` to
     ~1e-9 mm and ~1e-11 rad (measured; see tests/calibration/test_handeye.py).
 
+    OpenCV's hand-eye methods (Tsai, Park, Horaud, Andreff, Daniilidis) loop over all pairs
+    of samples, so their time grows with the square of the count (20-67 s at 2,000 samples on
+    one core); they are refused above 2,000 samples (:func:`calibrate` passes them at most
+    ``CalibrationOptions.max_hand_eye_samples``). Shah and Li are linear (3-5 s at 10^5).
+
     Raises
     ------
     InputError
-        Fewer than 3 samples.
+        Fewer than 3 samples; more than 2,000 for a hand-eye method.
     DegenerateCalibration
         OpenCV raised, returned non-finite or non-rigid numbers, or (Tsai) the identity it
         returns when it found too few informative motions.
@@ -779,6 +1365,13 @@ def solve_closed_form(
     m = parse_method(method)
     if samples.n < MIN_SAMPLES:
         raise InputError(f"calibration needs at least {MIN_SAMPLES} pose samples, got {samples.n}")
+    if not m.solves_robot_world and samples.n > _HAND_EYE_SOLVER_MAX:
+        raise InputError(
+            f"method {m.value}: OpenCV's calibrateHandEye loops over all pairs of samples (time "
+            f"grows with their square: ~20 s at {_HAND_EYE_SOLVER_MAX:,}); pass at most "
+            f"{_HAND_EYE_SOLVER_MAX:,} samples, got {samples.n:,} (calibrate() passes a subset), "
+            "or use method shah or li"
+        )
     cv2 = _cv2()
     fn_name, flag = opencv_method(m)
     try:
@@ -844,7 +1437,8 @@ def refine_calibration(
     with the prediction ``P_j = Y B_j X`` and the measurement ``A_j = G_j⁻¹ M_j``:
     ``w · rotvec(R_P^T R_A)`` (``w = options.rotation_weight_mm_per_rad``) and ``t_A - t_P``
     (mm), so a rotation error counts as the displacement it causes ``w`` mm from the DRF.
-    ``scipy.optimize.least_squares`` (trust region reflective, ``options.loss``).
+    ``scipy.optimize.least_squares``: Levenberg-Marquardt for the linear loss, trust region
+    reflective with ``options.loss`` otherwise (linear in the samples: ~2 s at 10^5).
 
     Returns
     -------
@@ -854,26 +1448,41 @@ def refine_calibration(
     opts = options or CalibrationOptions()
     X0 = tf.check_rigid(T_tcp_tool, "T_tcp_tool", atol=1e-6)
     Y0 = tf.check_rigid(T_basedrf_base, "T_basedrf_base", atol=1e-6)
-    A = samples.T_basedrf_tool
-    B = np.asarray(samples.T_base_tcp)
+    kernel = _ResidualKernel(samples.T_basedrf_tool, np.asarray(samples.T_base_tcp))
     w = opts.rotation_weight_mm_per_rad
 
-    def residuals(p: Array) -> Array:
-        rv, dt = _residual_vectors(A, B, _perturbed(X0, p[:6]), _perturbed(Y0, p[6:]))
-        return np.concatenate([w * rv, dt], axis=1).ravel()
+    scale = np.array([w, w, w, 1.0, 1.0, 1.0])[:, None]
 
-    sol = least_squares(
-        residuals,
-        np.zeros(12),
-        method="trf",
-        loss=opts.loss,
-        f_scale=opts.loss_scale_mm,
-        x_scale="jac",
-        ftol=1e-12,
-        xtol=1e-12,
-        gtol=1e-12,
-        max_nfev=200,
-    )
+    def residuals(p: Array) -> Array:
+        return (kernel.stacked(_perturbed(X0, p[:6]), _perturbed(Y0, p[6:])) * scale).ravel()
+
+    if opts.loss == "linear":
+        # MINPACK's Levenberg-Marquardt: a QR of the (6n, 12) Jacobian per step, about half
+        # the time of trf's SVD at 10^5 samples (2 s against 5 s); it counts the 12
+        # evaluations of each finite-difference Jacobian in max_nfev.
+        sol = least_squares(
+            residuals,
+            np.zeros(12),
+            method="lm",
+            x_scale="jac",
+            ftol=1e-12,
+            xtol=1e-12,
+            gtol=1e-12,
+            max_nfev=200 * 13,
+        )
+    else:
+        sol = least_squares(
+            residuals,
+            np.zeros(12),
+            method="trf",
+            loss=opts.loss,
+            f_scale=opts.loss_scale_mm,
+            x_scale="jac",
+            ftol=1e-12,
+            xtol=1e-12,
+            gtol=1e-12,
+            max_nfev=200,
+        )
     X = tf.orthonormalize(_perturbed(X0, sol.x[:6]))
     Y = tf.orthonormalize(_perturbed(Y0, sol.x[6:]))
     return X, Y, RefinementReport(bool(sol.success), int(sol.nfev), str(sol.message))
@@ -884,39 +1493,106 @@ def refine_calibration(
 # ---------------------------------------------------------------------------------------------
 
 
+def _closed_form_subset(
+    samples: PoseSamples, method: Method, options: CalibrationOptions
+) -> PoseSamples:
+    """At most ``max_closed_form_samples`` (robot-world) or ``max_hand_eye_samples`` (hand-eye)
+    samples, evenly spaced over the file; all of them when there are not more."""
+    cap = (
+        options.max_closed_form_samples
+        if method.solves_robot_world
+        else min(options.max_hand_eye_samples, _HAND_EYE_SOLVER_MAX)
+    )
+    if samples.n <= cap:
+        return samples
+    idx = np.unique(np.linspace(0, samples.n - 1, cap).round().astype(np.intp))
+    return PoseSamples(
+        np.asarray(samples.T_base_tcp)[idx],
+        np.asarray(samples.T_tracker_tool)[idx],
+        np.asarray(samples.T_tracker_basedrf)[idx],
+        tuple(samples.labels[k] for k in idx),
+    )
+
+
 def calibrate(
     samples: PoseSamples,
     method: Method | str = Method.SHAH,
     *,
     refine: bool = True,
     options: CalibrationOptions | None = None,
+    force: bool = False,
 ) -> Calibration:
     """Estimate ``X = T_tcp_tool`` and ``Y = T_basedrf_base`` from pose samples (eq. 1).
 
-    1. Checks: at least 3 samples; every pose rigid (re-orthonormalised); the relative robot
-       motions rotate at least ``options.min_rotation_deg`` about at least 2 axes at least
+    1. Checks: at most ``options.max_samples`` and at least 3 samples; every pose rigid
+       (re-orthonormalised); duplicated rows (a warning). Samples are grouped into stations
+       (:func:`find_stations`); the relative robot motions between stations must rotate at
+       least ``options.min_rotation_deg`` about at least 2 axes at least
        ``options.min_axis_separation_deg`` apart (marginal values go to ``warnings``).
-    2. OpenCV closed form ``method`` (:func:`solve_closed_form`).
-    3. With ``refine``, :func:`refine_calibration` from the closed form.
-    4. Residual check: warn when the RMS exceeds ``options.max_residual_rms_mm`` or
-       ``options.max_residual_rms_deg``.
+    2. Plausibility (:class:`ImplausibleCalibrationData` unless ``force``): swapped ``tcp_`` /
+       ``tool_`` columns (with a fixed base DRF), and the screw invariant of the translations
+       (one side in metres, mixed units, rows out of sync).
+    3. OpenCV closed form ``method`` (:func:`solve_closed_form`) on at most
+       ``options.max_closed_form_samples`` / ``max_hand_eye_samples`` samples.
+    4. With ``refine``, :func:`refine_calibration` over all samples from the closed form.
+    5. Residuals: refused (unless ``force``) when their RMS exceeds
+       ``options.max_residual_fraction`` of the motions' spread (inverted poses, a moved DRF);
+       a warning above ``options.max_residual_rms_mm`` / ``max_residual_rms_deg``.
+
+    Parameters
+    ----------
+    samples : PoseSamples
+    method : Method or str
+        The closed form (default Shah).
+    refine : bool
+        Refine by least squares after the closed form (default True).
+    options : CalibrationOptions, optional
+        Thresholds and settings (defaults: ``CalibrationOptions()``).
+    force : bool
+        Accept data that the plausibility checks refuse; their messages are kept in
+        :attr:`Calibration.warnings` (``"forced: ..."``). Degenerate motions are never accepted.
 
     Raises
     ------
     InputError
-        Fewer than 3 samples; an unknown method.
+        Fewer than 3 or more than ``options.max_samples`` samples; an unknown method.
     NotRigidError
         A pose that is not rigid (naming the sample and the pose).
     DegenerateCalibration
         The motions cannot determine the calibration (the message says what to add).
+    ImplausibleCalibrationData
+        The data look wrong in a typical way (the message names the likely cause).
     """
     opts = options or CalibrationOptions()
     m = parse_method(method)
+    if samples.n > opts.max_samples:
+        raise InputError(
+            f"calibration: at most {opts.max_samples:,} samples (a documented cap, "
+            f"CalibrationOptions.max_samples; 10^5 take a few seconds), got {samples.n:,}: "
+            "calibrate a subset, or raise the cap"
+        )
     data = samples.validated(opts.rigid_atol)
-    diversity, warnings = _check_diversity(data, opts)
+    warnings: list[str] = []
+    dup = _duplicates_warning(data)
+    if dup is not None:
+        warnings.append(dup)
+    mo = _motions(data, opts.station_tol_mm, opts.station_tol_deg, opts.max_pairs)
+    diversity, div_warnings = _check_diversity(data, mo, opts)
+    warnings += div_warnings
+
+    def implausible(message: str | None) -> None:
+        if message is None:
+            return
+        if not force:
+            raise ImplausibleCalibrationData(f"{message}; {_FORCE_HINT}")
+        warnings.append(f"forced: {message}")
+
+    implausible(_swap_check(data, opts))
+    implausible(_screw_check(mo, opts))
+    first = _closed_form_subset(data, m, opts)
     if m is Method.TSAI:
-        _check_tsai(data, opts)
-    X, Y = solve_closed_form(data, m)
+        _check_tsai(first, opts)
+    X, Y = solve_closed_form(first, m)
     mm0, deg0 = calibration_residuals(data, X, Y)
     cf_rms_mm = float(np.sqrt(np.mean(mm0**2)))
     cf_rms_deg = float(np.sqrt(np.mean(deg0**2)))
@@ -926,6 +1602,8 @@ def calibrate(
             warnings.append(f"refinement did not converge: {report.message}")
     mm, deg = calibration_residuals(data, X, Y)
     res_mm, res_deg = ResidualStats.of(mm), ResidualStats.of(deg)
+    implausible(_residual_check(data, mm, deg, opts))
+    implausible(_base_distance_check(data, Y, opts))
     if res_mm.rms > opts.max_residual_rms_mm or res_deg.rms > opts.max_residual_rms_deg:
         worst = int(np.argmax(mm / opts.max_residual_rms_mm + deg / opts.max_residual_rms_deg))
         warnings.append(

@@ -13,8 +13,11 @@ Pose pairs: per sample ``j`` the robot TCP pose ``T_base_tcp`` (``B_j``), the to
   [{"label": ..., "T_base_tcp": 4x4, "T_tracker_tool": 4x4, "T_tracker_basedrf": 4x4}]}``.
 
 A bad file raises :class:`~trackloop.errors.InputError` naming the file, the line or sample,
-the field and what was expected. Writers never leave a half-written file: they write a
-temporary file in the same folder and ``os.replace`` it onto the target.
+the field and what was expected. Readers check every pose of a file at once (numpy) and word
+the message from the first bad row read again field by field, so 10^5 samples read in about
+2 s; ``read_pose_pairs(..., max_samples=)`` refuses a larger file before reading its
+numbers. Writers never leave a half-written file: they write a temporary file in the same
+folder and ``os.replace`` it onto the target.
 
 >>> import tempfile, pathlib
 >>> import numpy as np
@@ -31,12 +34,13 @@ temporary file in the same folder and ``os.replace`` it onto the target.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import math
+import operator
 import os
-import re
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -58,6 +62,7 @@ from trackloop.calibration.handeye import (
 )
 from trackloop.errors import InputError
 from trackloop.geometry import transforms as tf
+from trackloop.validate import whole
 
 Array: TypeAlias = NDArray[np.float64]
 
@@ -97,10 +102,22 @@ MATRIX_SUFFIXES = tuple(f"m{r}{c}" for r in range(4) for c in range(4))
 FILE_RIGID_ATOL = 1e-4
 QUATERNION_NORM_ATOL = 1e-3
 
+#: With ``max_samples``, a pose-pair file larger than this many bytes per sample is refused
+#: before it is read: a sample takes ~420 bytes in our CSV, ~1.2 KB in our JSON.
+MAX_BYTES_PER_SAMPLE = 4096
+
 
 # ---------------------------------------------------------------------------------------------
 # Helpers
 # ---------------------------------------------------------------------------------------------
+
+
+def _check_count(path: Path, n: int, max_samples: int | None) -> None:
+    if max_samples is not None and n > max_samples:
+        raise InputError(
+            f"{path}: {n:,} samples, more than the documented cap of {max_samples:,} "
+            "(trackloop.calibration.MAX_SAMPLES): calibrate a subset of the rows"
+        )
 
 
 def _read_text(path: Path) -> str:
@@ -128,22 +145,35 @@ def _atomic_write_text(path: Path, text: str) -> Path:
         raise InputError(f"{path}: cannot write ({exc.strerror})") from None
 
 
-def _float_text(x: float) -> str:
-    return repr(float(x))  # shortest text that reads back to the same float
+def _is_number_list(obj: list[Any]) -> bool:
+    return all(type(x) is float or (type(x) is int) for x in obj)
 
 
-# An array of numbers as json.dumps(indent=2) lays it out: one element per line. Strings never
-# hold a raw newline, so this cannot match inside a label or a warning.
-_NUMBER_LIST = re.compile(r"\[\n\s+([-+0-9.eE]+(?:,\n\s+[-+0-9.eE]+)*)\n\s*\]")
+def _pretty(obj: Any, pad: str = "") -> str:
+    """``json.dumps(obj, indent=2)``'s layout, but each innermost list of numbers on one line
+    (a matrix row, a list of residuals). Scalars and those lists go through the C encoder, so
+    10^5 samples write in about a second (the indenting encoder is pure Python)."""
+    inner = pad + "  "
+    if isinstance(obj, dict):
+        if not obj:
+            return "{}"
+        items = [
+            f"{inner}{json.dumps(str(k), ensure_ascii=False)}: {_pretty(v, inner)}"
+            for k, v in obj.items()
+        ]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(obj, list | tuple):
+        if not obj:
+            return "[]"
+        if _is_number_list(list(obj)):
+            return json.dumps(list(obj), allow_nan=False)
+        return "[\n" + ",\n".join(inner + _pretty(v, inner) for v in obj) + "\n" + pad + "]"
+    return json.dumps(obj, allow_nan=False, ensure_ascii=False)
 
 
 def _dumps(obj: Any) -> str:
     """JSON with 2-space indents but each innermost list of numbers on one line."""
-    text = json.dumps(obj, indent=2, allow_nan=False, ensure_ascii=False)
-    return (
-        _NUMBER_LIST.sub(lambda m: "[" + ", ".join(re.split(r",\s+", m.group(1))) + "]", text)
-        + "\n"
-    )
+    return _pretty(obj) + "\n"
 
 
 def _format_of(path: Path, fmt: str | None) -> PoseFileFormat:
@@ -174,10 +204,12 @@ def _quat_to_matrix(q_wxyz: Array) -> Array:
     )
 
 
-def _matrix_to_quat(R: Array) -> Array:
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    q = np.array([w, x, y, z])
-    return q if w >= 0 else -q  # the same rotation; a stable sign makes diffs readable
+def _matrices_to_quats(R: Array) -> Array:
+    """Unit quaternions (w, x, y, z), shape (n, 4), of rotations (n, 3, 3), ``w >= 0``: the same
+    rotation as ``-q``, but a stable sign makes diffs readable."""
+    xyzw = np.asarray(Rotation.from_matrix(R).as_quat(), dtype=np.float64).reshape(-1, 4)
+    q = xyzw[:, [3, 0, 1, 2]]
+    return np.where(q[:, :1] >= 0, q, -q)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -208,18 +240,15 @@ def _pose_columns(header: list[str], prefix: str) -> tuple[CsvLayout, list[int]]
     )
 
 
-def _read_csv(path: Path, text: str) -> PoseSamples:
+def _read_csv(path: Path, text: str, max_samples: int | None = None) -> PoseSamples:
     reader = csv.reader(io.StringIO(text), skipinitialspace=True)
     header: list[str] | None = None
     header_line = 0
     rows: list[tuple[int, list[str]]] = []
     try:
         for fields in reader:
-            if (
-                not fields
-                or all(not f.strip() for f in fields)
-                or fields[0].lstrip().startswith("#")
-            ):
+            head = fields[0].strip() if fields else ""
+            if head.startswith("#") or (not head and all(not f.strip() for f in fields)):
                 continue
             if header is None:
                 header, header_line = [f.strip() for f in fields], reader.line_num
@@ -240,42 +269,114 @@ def _read_csv(path: Path, text: str) -> PoseSamples:
             raise InputError(f"{path}, line {header_line} (header): {exc}") from None
     if not rows:
         raise InputError(f"{path}: no samples (a header but no data rows)")
-    label_col = header.index("sample") if "sample" in header else None
-    poses: dict[str, list[Array]] = {name: [] for name in POSE_PREFIXES.values()}
-    labels: list[str] = []
-    for j, (line, fields) in enumerate(rows):
+    _check_count(path, len(rows), max_samples)
+    for line, fields in rows:
         if len(fields) != len(header):
             raise InputError(
                 f"{path}, line {line}: expected {len(header)} fields (as in the header), got "
                 f"{len(fields)}"
             )
-        label = fields[label_col].strip() if label_col is not None else str(j)
-        labels.append(label)
-        where = f"{path}, line {line} (sample {label!r})"
-        for prefix, (layout, cols) in layouts.items():
-            values = []
-            for k in cols:
-                raw = fields[k].strip()
-                try:
-                    v = float(raw)
-                except ValueError:
-                    got = repr(raw) if raw else "an empty field"
-                    raise InputError(
-                        f"{where}, column {header[k]}: expected a number, got {got}"
-                    ) from None
-                if not math.isfinite(v):
-                    raise InputError(
-                        f"{where}, column {header[k]}: expected a finite number, got {raw!r}"
-                    )
-                values.append(v)
-            name = POSE_PREFIXES[prefix]
-            poses[name].append(_pose_from_values(values, layout, f"{where}: {name}", prefix))
+    label_col = header.index("sample") if "sample" in header else None
+    labels = [
+        fields[label_col].strip() if label_col is not None else str(j)
+        for j, (_, fields) in enumerate(rows)
+    ]
+    # Every pose of every row at once; the first row with a problem (a field that is not a
+    # finite number, a quaternion that is not unit, a matrix that is not rigid) is then read
+    # again one field at a time, which words the message.
+    n = len(rows)
+    poses: dict[str, Array] = {}
+    first_bad = n
+    for prefix, (layout, cols) in layouts.items():
+        values, bad = _parse_block(rows, cols)
+        T, bad_pose = _poses_from_block(values, layout, bad)
+        bad |= bad_pose
+        if bad.any():
+            first_bad = min(first_bad, int(np.argmax(bad)))
+        poses[POSE_PREFIXES[prefix]] = T
+    if first_bad < n:
+        _raise_for_row(path, header, rows[first_bad], labels[first_bad], layouts)
     return PoseSamples(
-        np.stack(poses["T_base_tcp"]),
-        np.stack(poses["T_tracker_tool"]),
-        np.stack(poses["T_tracker_basedrf"]),
-        tuple(labels),
+        poses["T_base_tcp"], poses["T_tracker_tool"], poses["T_tracker_basedrf"], tuple(labels)
     )
+
+
+def _parse_block(
+    rows: list[tuple[int, list[str]]], cols: list[int]
+) -> tuple[Array, NDArray[np.bool_]]:
+    """The numbers in columns ``cols`` of every row, (n, k), and which rows hold a field that
+    is not a finite number."""
+    pick = operator.itemgetter(*cols)
+    try:
+        values = np.array([list(map(float, pick(fields))) for _, fields in rows])
+    except ValueError:  # some field is not a number: find which rows, one at a time
+        texts = [pick(fields) for _, fields in rows]
+        values = np.zeros((len(texts), len(cols)))
+        bad = np.zeros(len(texts), dtype=bool)
+        for r, t in enumerate(texts):
+            try:
+                values[r] = [float(x) for x in t]
+            except ValueError:
+                bad[r] = True
+        return values, bad | ~np.isfinite(values).all(axis=1)
+    bad = ~np.isfinite(values).all(axis=1)
+    return values, bad
+
+
+def _poses_from_block(
+    values: Array, layout: CsvLayout, bad: NDArray[np.bool_]
+) -> tuple[Array, NDArray[np.bool_]]:
+    """Poses (n, 4, 4) from rows of numbers, and which rows are not valid poses."""
+    n = values.shape[0]
+    ok = ~bad
+    if layout == "quaternion":
+        q = values[:, 3:]
+        norm = np.linalg.norm(q, axis=1)
+        bad_pose = ok & (np.abs(norm - 1.0) > QUATERNION_NORM_ATOL)
+        good = ok & ~bad_pose
+        R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        if good.any():
+            qn = q[good] / norm[good, None]
+            R[good] = Rotation.from_quat(qn[:, [1, 2, 3, 0]]).as_matrix()
+        return tf.make_pose(R, np.where(good[:, None], values[:, :3], 0.0)), bad_pose
+    T = np.where(ok[:, None], values, np.eye(4).ravel()).reshape(n, 4, 4)
+    err = tf.rigidity_error(T)
+    bad_pose = ok & (err > FILE_RIGID_ATOL)
+    fix = ~bad_pose & (err > 1e-14)  # rigid to round-off stays as read: round trips are exact
+    if fix.any():
+        T[fix] = tf.orthonormalize(T[fix])
+    return T, bad_pose
+
+
+def _raise_for_row(
+    path: Path,
+    header: list[str],
+    row: tuple[int, list[str]],
+    label: str,
+    layouts: dict[str, tuple[CsvLayout, list[int]]],
+) -> None:
+    """Read one row field by field and raise the :class:`InputError` that names its problem."""
+    line, fields = row
+    where = f"{path}, line {line} (sample {label!r})"
+    for prefix, (layout, cols) in layouts.items():
+        values = []
+        for k in cols:
+            raw = fields[k].strip()
+            try:
+                v = float(raw)
+            except ValueError:
+                got = repr(raw) if raw else "an empty field"
+                raise InputError(
+                    f"{where}, column {header[k]}: expected a number, got {got}"
+                ) from None
+            if not math.isfinite(v):
+                raise InputError(
+                    f"{where}, column {header[k]}: expected a finite number, got {raw!r}"
+                )
+            values.append(v)
+        name = POSE_PREFIXES[prefix]
+        _pose_from_values(values, layout, f"{where}: {name}", prefix)
+    raise InputError(f"{where}: not a valid sample")  # pragma: no cover - the screen agrees
 
 
 def _pose_from_values(values: list[float], layout: CsvLayout, where: str, prefix: str) -> Array:
@@ -315,16 +416,16 @@ def _write_csv(
         out.write(f"# metadata: {json.dumps(metadata, sort_keys=True)}\n")
     w = csv.writer(out, lineterminator="\n")
     w.writerow(header)
-    for j in range(samples.n):
-        row = [samples.labels[j]]
-        for name in POSE_PREFIXES.values():
-            T = np.asarray(getattr(samples, name)[j])
-            if layout == "quaternion":
-                vals = [*T[:3, 3], *_matrix_to_quat(T[:3, :3])]
-            else:
-                vals = list(T.ravel())
-            row += [_float_text(v) for v in vals]
-        w.writerow(row)
+    blocks = []
+    for name in POSE_PREFIXES.values():
+        T = np.asarray(getattr(samples, name), dtype=np.float64)
+        if layout == "quaternion":
+            blocks.append(np.hstack([T[:, :3, 3], _matrices_to_quats(T[:, :3, :3])]))
+        else:
+            blocks.append(T.reshape(-1, 16))
+    table = np.hstack(blocks).tolist()
+    for label, vals in zip(samples.labels, table, strict=True):
+        w.writerow([label, *map(repr, vals)])  # shortest text that reads back to the float
     return out.getvalue()
 
 
@@ -370,7 +471,9 @@ def _check_header(path: Path, doc: Any, expected_format: str) -> None:
         )
 
 
-def _matrix_from_json(value: Any, where: str) -> Array:
+def _matrix_list(value: Any, where: str) -> Any:
+    """``value`` if it is 4 rows of 4 finite numbers, else :class:`InputError` naming the
+    first entry that is not (rigidity is checked by the caller)."""
     if not (
         isinstance(value, list)
         and len(value) == 4
@@ -381,13 +484,38 @@ def _matrix_from_json(value: Any, where: str) -> Array:
         )
     for r, row in enumerate(value):
         for c, x in enumerate(row):
+            if type(x) is float or type(x) is int:  # the common case, fast
+                if x - x != 0 or abs(x) > 1e300:  # inf, nan, or an int beyond float
+                    raise InputError(f"{where}: expected finite numbers, got {x!r} at [{r}][{c}]")
+                continue
             if isinstance(x, bool) or not isinstance(x, int | float):
                 raise InputError(f"{where}: expected numbers, got {x!r} at [{r}][{c}]")
             if not math.isfinite(x):
                 raise InputError(f"{where}: expected finite numbers, got {x!r} at [{r}][{c}]")
-    T = np.asarray(value, dtype=np.float64)
+    return value
+
+
+def _matrix_from_json(value: Any, where: str) -> Array:
+    T = np.asarray(_matrix_list(value, where), dtype=np.float64)
     tf.check_rigid(T, name=where, atol=FILE_RIGID_ATOL)
     return _clean(T)
+
+
+def _rigid_stack(matrices: list[Any], wheres: list[str]) -> Array:
+    """Checked 4x4 lists stacked (k, 4, 4), checked rigid in one go and cleaned as
+    :func:`_clean` does; the first non-rigid one raises through :func:`tf.check_rigid`."""
+    if not matrices:
+        return np.zeros((0, 4, 4))
+    T = np.asarray(matrices, dtype=np.float64).reshape(-1, 4, 4)
+    err = tf.rigidity_error(T)
+    bad = err > FILE_RIGID_ATOL
+    if bad.any():
+        k = int(np.argmax(bad))
+        tf.check_rigid(T[k], name=wheres[k], atol=FILE_RIGID_ATOL)
+    fix = err > 1e-14
+    if fix.any():
+        T[fix] = tf.orthonormalize(T[fix])
+    return T
 
 
 def _dims(value: Any) -> tuple[int, ...] | None:
@@ -417,7 +545,7 @@ def _shape(value: Any) -> str:
 _SAMPLE_KEYS = ("T_base_tcp", "T_tracker_tool", "T_tracker_basedrf")
 
 
-def _read_json_pairs(path: Path, text: str) -> PoseSamples:
+def _read_json_pairs(path: Path, text: str, max_samples: int | None = None) -> PoseSamples:
     doc = _load_json(path, text)
     _check_header(path, doc, POSE_PAIRS_FORMAT)
     samples = doc.get("samples")
@@ -425,32 +553,35 @@ def _read_json_pairs(path: Path, text: str) -> PoseSamples:
         raise InputError(f"{path}: samples: expected a list of samples, got {_shape(samples)}")
     if not samples:
         raise InputError(f'{path}: no samples ("samples" is empty)')
-    poses: dict[str, list[Array]] = {k: [] for k in _SAMPLE_KEYS}
+    _check_count(path, len(samples), max_samples)
+    matrices: list[Any] = []  # sample-major: 3 per sample, in _SAMPLE_KEYS order
+    wheres: list[str] = []
     labels: list[str] = []
     for j, s in enumerate(samples):
         where = f"{path}, samples[{j}]"
-        if not isinstance(s, dict):
-            raise InputError(f"{where}: expected an object with {', '.join(_SAMPLE_KEYS)}")
-        unknown = sorted(set(s) - {*_SAMPLE_KEYS, "label"})
-        if unknown:
-            raise InputError(
-                f"{where}: unknown key(s) {', '.join(unknown)}; expected "
-                f"{', '.join(_SAMPLE_KEYS)} and optionally label"
-            )
-        label = s.get("label", str(j))
-        if isinstance(label, bool) or not isinstance(label, str | int):
-            raise InputError(f"{where}: label: expected a string, got {label!r}")
-        labels.append(str(label))
-        for key in _SAMPLE_KEYS:
-            if key not in s:
-                raise InputError(f"{where} (label {str(label)!r}): missing {key}")
-            poses[key].append(_matrix_from_json(s[key], f"{where}: {key}"))
-    return PoseSamples(
-        np.stack(poses["T_base_tcp"]),
-        np.stack(poses["T_tracker_tool"]),
-        np.stack(poses["T_tracker_basedrf"]),
-        tuple(labels),
-    )
+        try:
+            if not isinstance(s, dict):
+                raise InputError(f"{where}: expected an object with {', '.join(_SAMPLE_KEYS)}")
+            unknown = sorted(set(s) - {*_SAMPLE_KEYS, "label"})
+            if unknown:
+                raise InputError(
+                    f"{where}: unknown key(s) {', '.join(unknown)}; expected "
+                    f"{', '.join(_SAMPLE_KEYS)} and optionally label"
+                )
+            label = s.get("label", str(j))
+            if isinstance(label, bool) or not isinstance(label, str | int):
+                raise InputError(f"{where}: label: expected a string, got {label!r}")
+            labels.append(str(label))
+            for key in _SAMPLE_KEYS:
+                if key not in s:
+                    raise InputError(f"{where} (label {str(label)!r}): missing {key}")
+                matrices.append(_matrix_list(s[key], f"{where}: {key}"))
+                wheres.append(f"{where}: {key}")
+        except InputError:
+            _rigid_stack(matrices, wheres)  # a pose read before this one is reported first
+            raise
+    T = _rigid_stack(matrices, wheres).reshape(len(samples), 3, 4, 4)
+    return PoseSamples(T[:, 0], T[:, 1], T[:, 2], tuple(labels))
 
 
 def _matrix_json(T: Array) -> list[list[float]]:
@@ -479,7 +610,9 @@ def _write_json_pairs(samples: PoseSamples, metadata: dict[str, Any] | None = No
 # ---------------------------------------------------------------------------------------------
 
 
-def read_pose_pairs(path: str | os.PathLike[str], *, format: str | None = None) -> PoseSamples:
+def read_pose_pairs(
+    path: str | os.PathLike[str], *, format: str | None = None, max_samples: int | None = None
+) -> PoseSamples:
     """Read pose samples from a CSV or JSON pose-pair file.
 
     Parameters
@@ -487,6 +620,10 @@ def read_pose_pairs(path: str | os.PathLike[str], *, format: str | None = None) 
     path
         The file; its extension (``.csv``, ``.json``) picks the format unless ``format``.
     format : {"csv", "json"}, optional
+    max_samples : int, optional
+        Refuse a file with more samples than this before reading its numbers (and one larger
+        than ``max_samples`` x 4 KB before reading it at all); ``trackloop calibrate`` passes
+        :data:`~trackloop.calibration.MAX_SAMPLES`. No cap by default.
 
     Returns
     -------
@@ -503,10 +640,20 @@ def read_pose_pairs(path: str | os.PathLike[str], *, format: str | None = None) 
     """
     p = Path(path)
     fmt = _format_of(p, format)
+    if max_samples is not None:
+        max_samples = whole(max_samples, "max_samples", minimum=1)
+        with contextlib.suppress(OSError):  # a missing file is worded by _read_text
+            size = p.stat().st_size
+            if p.is_file() and size > max_samples * MAX_BYTES_PER_SAMPLE:
+                raise InputError(
+                    f"{p}: {size:,} bytes is more than {max_samples:,} samples can take "
+                    f"(at most {MAX_BYTES_PER_SAMPLE:,} bytes per sample; a documented cap of "
+                    f"{max_samples:,} samples)"
+                )
     text = _read_text(p)
     if fmt == "csv":
-        return _read_csv(p, text)
-    return _read_json_pairs(p, text)
+        return _read_csv(p, text, max_samples)
+    return _read_json_pairs(p, text, max_samples)
 
 
 def write_pose_pairs(
@@ -590,6 +737,7 @@ def calibration_to_json(
             "max_angle_mismatch_deg": d.max_angle_mismatch_deg,
             "mismatch_samples": list(d.mismatch_samples),
             "min_rotation_deg": d.min_rotation_deg,
+            "n_stations": d.n_stations,
         },
         "warnings": list(c.warnings),
         "trackloop_version": trackloop.__version__,
@@ -647,6 +795,13 @@ class _Fields:
             raise InputError(f"{self.path}: {self._key(key)}: expected a whole number, got {v!r}")
         return v
 
+    def optional_integer(self, key: str) -> int | None:
+        """A whole number, or ``None`` when the key is absent or null (added after version 1
+        files were first written: older files still read)."""
+        if self.obj.get(key) is None:
+            return None
+        return self.integer(key)
+
     def string(self, key: str, *, nullable: bool = False) -> str | None:
         v = self.get(key)
         if v is None and nullable:
@@ -695,7 +850,9 @@ def _stats_from(f: _Fields, n: int) -> ResidualStats:
 def read_calibration(path: str | os.PathLike[str]) -> CalibrationFile:
     """Read a ``trackloop-calibration`` JSON file written by :func:`write_calibration`.
 
-    Every key :func:`write_calibration` writes is required (no silent defaults).
+    Every key :func:`write_calibration` writes is required (no silent defaults), except
+    ``diversity.n_stations``, which files written before it was recorded lack (read as
+    ``None``).
 
     Raises
     ------
@@ -742,6 +899,7 @@ def read_calibration(path: str | os.PathLike[str]) -> CalibrationFile:
         max_angle_mismatch_deg=div.number("max_angle_mismatch_deg"),
         mismatch_samples=(mismatch[0], mismatch[1]),
         min_rotation_deg=div.number("min_rotation_deg"),
+        n_stations=div.optional_integer("n_stations"),
     )
     calibration = Calibration(
         T_tcp_tool=X,

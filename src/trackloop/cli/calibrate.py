@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -16,52 +17,102 @@ from trackloop import __version__
 from trackloop.cli import _args
 from trackloop.errors import InputError
 
+#: Caps of ``simulate-calibration`` (documented in docs/calibration.md): samples as many as
+#: ``calibrate`` takes (trackloop.calibration.MAX_SAMPLES); frames averaged per sample, the
+#: lab study's cap (a DRF held static for 10,000 frames is 2 s at the Certus' 4,600 Hz).
+MAX_SIMULATED_SAMPLES = 100_000
+MAX_FRAMES = 10_000
+# Measured (simulate-calibration --samples 100000: 6.2 s, 42 MB of CSV): for the size estimate
+# of a refusal. Bytes per sample of the written file, seconds per sample of the whole run.
+_BYTES_PER_SAMPLE = {".csv": 420, ".json": 1_100}
+_SECONDS_PER_SAMPLE = 7e-5
+
 
 def register(sub: Any) -> None:
     p = sub.add_parser(
         "calibrate",
         help="estimate X (TCP->tool DRF) and Y (base DRF->base) from a pose-pair file",
-        description="Reads a pose-pair file (CSV or JSON, see docs/calibration.md), solves "
-        "AX = YB with an OpenCV closed form, refines over all samples and writes the "
-        "calibration JSON.",
+        description="Reads a pose-pair file (CSV or JSON, see docs/calibration.md), checks it "
+        "(units, swapped or inverted poses, motion diversity), solves AX = YB with an OpenCV "
+        "closed form, refines over all samples and writes the calibration JSON.",
     )
-    p.add_argument("poses", type=Path, help="pose-pair file (.csv or .json)")
-    p.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
+    p.add_argument(
+        "poses",
+        type=Path,
+        help="pose-pair file (.csv or .json; at most 100,000 samples)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="calibration JSON to write (required; not the poses or --truth file)",
+    )
     p.add_argument(
         "--method",
         default="shah",
         help="closed form: shah, li (robot-world), tsai, park, horaud, andreff, "
-        "daniilidis (hand-eye); default shah",
+        "daniilidis (hand-eye) (default shah)",
     )
-    p.add_argument("--no-refine", action="store_true", help="skip the least-squares refinement")
+    p.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="skip the least-squares refinement (default: refine)",
+    )
     p.add_argument(
         "--truth",
         type=Path,
         default=None,
-        help="truth file written by simulate-calibration: print the estimate's error",
+        help="truth file written by simulate-calibration: print the estimate's error "
+        "(default none)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="calibrate data that look wrong in a typical way (one side in metres, tcp_ and "
+        "tool_ columns swapped, inverted poses); each refusal is kept as a warning in the "
+        "calibration file (default: refuse)",
     )
     p.set_defaults(run=run_calibrate)
 
     s = sub.add_parser(
         "simulate-calibration",
         help="record a pose-pair file from the digital twin of the lab (and its truth)",
+        description="Records pose pairs from the digital twin of the lab (KUKA LWR 4+ with "
+        "kinematic errors, Optotrak Certus) and writes them with a truth file "
+        "(<out stem>.truth.json) holding the true X and Y.",
     )
-    s.add_argument("--out", type=Path, required=True, help="pose-pair file to write (.csv/.json)")
-    s.add_argument("--samples", type=_args.count, default=25, help="valid samples (default 25)")
+    s.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="pose-pair file to write, .csv or .json (required; the truth file goes beside it)",
+    )
+    s.add_argument(
+        "--samples",
+        type=_args.count,
+        default=25,
+        help=f"valid samples, 3 to {MAX_SIMULATED_SAMPLES:,} (default 25)",
+    )
     s.add_argument(
         "--spread-deg",
         type=_args.positive,
         default=25.0,
-        help="joint spread about home, degrees (default 25)",
+        help="joint spread about home, degrees, below 180 (default 25)",
     )
     s.add_argument(
         "--frames",
         type=_args.count,
         default=100,
-        help="tracker frames averaged per sample (default 100)",
+        help=f"tracker frames averaged per sample, 1 to {MAX_FRAMES:,} (default 100)",
     )
-    s.add_argument("--errors", default="paper_lwr4plus", help="kinematic-error preset")
-    s.add_argument("--seed", type=_args.count, default=0, help="seed of robot and noise")
+    s.add_argument(
+        "--errors",
+        default="paper_lwr4plus",
+        help="kinematic-error preset: paper_lwr4plus or ideal (default paper_lwr4plus)",
+    )
+    s.add_argument(
+        "--seed", type=_args.count, default=0, help="seed of robot and noise (default 0)"
+    )
     s.set_defaults(run=run_simulate_calibration)
 
 
@@ -88,19 +139,31 @@ def _read_truth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return X, Y
 
 
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
 def run_calibrate(args: argparse.Namespace) -> int:
-    from trackloop.calibration import calibrate, parse_method, pose_error
+    from trackloop.atomic import refuse_overwriting_inputs
+    from trackloop.calibration import MAX_SAMPLES, calibrate, parse_method, pose_error
     from trackloop.calibration.io import read_pose_pairs, write_calibration
 
     t0 = time.perf_counter()
     method = parse_method(args.method)
+    refuse_overwriting_inputs({"--out": args.out}, {"poses": args.poses, "--truth": args.truth})
     truth = _read_truth(args.truth) if args.truth is not None else None
-    samples = read_pose_pairs(args.poses)
-    cal = calibrate(samples, method, refine=not args.no_refine)
+    samples = read_pose_pairs(args.poses, max_samples=MAX_SAMPLES)
+    cal = calibrate(samples, method, refine=not args.no_refine, force=args.force)
     write_calibration(args.out, cal, source=args.poses)
+    d = cal.diversity
+    stations = "" if d.n_stations in (None, cal.n_samples) else f" at {d.n_stations:,} stations"
     print(
-        f"trackloop {__version__} calibrate: {cal.n_samples} samples, method {cal.method}"
-        f"{', refined' if cal.refined else ''}"
+        f"trackloop {__version__} calibrate: {cal.n_samples:,} samples{stations}, method "
+        f"{cal.method.value}{', refined' if cal.refined else ''}"
+    )
+    print(
+        f"  motions: {d.n_pairs:,} pairs, largest rotation {d.max_rotation_deg:.1f} deg, axes "
+        f"up to {d.axis_separation_deg:.1f} deg apart"
     )
     print(
         f"  residual per sample: rms {cal.residual_mm.rms:.3f} mm / "
@@ -108,7 +171,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         f"{cal.residual_deg.max:.3f} deg"
     )
     for w in cal.warnings:
-        print(f"  warning: {w}", file=sys.stderr)
+        print(f"trackloop calibrate: warning: {_one_line(w)}", file=sys.stderr)
     if truth is not None:
         ex = pose_error(cal.T_tcp_tool, truth[0])
         ey = pose_error(cal.T_basedrf_base, truth[1])
@@ -120,6 +183,56 @@ def run_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _same_file(a: Path, b: Path) -> bool:
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _check_simulate_args(args: argparse.Namespace) -> None:
+    """Every count and choice of simulate-calibration, before any work."""
+    from trackloop.models import robot_twin as twin
+
+    if args.errors not in twin.ACCURACY_PRESETS:
+        raise InputError(
+            f"--errors: expected one of {', '.join(twin.ACCURACY_PRESETS)}, got {args.errors!r}"
+        )
+    suffix = args.out.suffix.lower()
+    if suffix not in _BYTES_PER_SAMPLE:
+        raise InputError(f"--out: expected a .csv or .json file name, got {args.out}")
+    if args.samples < 3:
+        raise InputError(
+            f"--samples: expected at least 3 (a calibration needs 3), got {args.samples}"
+        )
+    if args.samples > MAX_SIMULATED_SAMPLES:
+        mb = args.samples * _BYTES_PER_SAMPLE[suffix] / 1e6
+        s = args.samples * _SECONDS_PER_SAMPLE
+        took = f"{s:,.0f} s" if s < 120 else f"{s / 60:,.0f} min"
+        raise InputError(
+            f"--samples {args.samples:,}: a {suffix[1:]} file of about {mb:,.0f} MB and about "
+            f"{took} of simulation; at most {MAX_SIMULATED_SAMPLES:,} (a documented cap: "
+            "calibrate takes at most that many)"
+        )
+    if not 1 <= args.frames <= MAX_FRAMES:
+        raise InputError(
+            f"--frames: expected 1 to {MAX_FRAMES:,} frames averaged per sample (a documented "
+            f"cap), got {args.frames:,}"
+        )
+    if not args.spread_deg < 180.0:
+        raise InputError(f"--spread-deg: expected below 180 degrees, got {args.spread_deg:g}")
+    if not args.out.parent.exists():
+        raise InputError(f"--out: folder {args.out.parent} does not exist")
+    truth = _truth_path(args.out)
+    if _same_file(args.out, truth):
+        raise InputError(
+            f"--out: {args.out} and its truth file {truth} are the same file (a link?); "
+            "writing one would destroy the other: choose another --out"
+        )
+
+
 def run_simulate_calibration(args: argparse.Namespace) -> int:
     from trackloop.atomic import atomic_path
     from trackloop.calibration.io import write_pose_pairs
@@ -128,16 +241,7 @@ def run_simulate_calibration(args: argparse.Namespace) -> int:
     from trackloop.studies.lab import simulate_calibration_samples
 
     t0 = time.perf_counter()
-    if args.errors not in twin.ACCURACY_PRESETS:
-        raise InputError(
-            f"--errors: expected one of {', '.join(twin.ACCURACY_PRESETS)}, got {args.errors!r}"
-        )
-    if args.samples < 3 or args.frames < 1:
-        raise InputError("--samples: expected at least 3; --frames: expected at least 1")
-    if args.out.suffix.lower() not in (".csv", ".json"):
-        raise InputError(f"--out: expected a .csv or .json file name, got {args.out}")
-    if not args.out.parent.exists():
-        raise InputError(f"--out: folder {args.out.parent} does not exist")
+    _check_simulate_args(args)
     scene = build_scene()
     errors = twin.ACCURACY_PRESETS[args.errors]
     arm = twin.sample_true_robot(scene.robot, errors, np.random.default_rng([args.seed, 0, 1]))
@@ -169,11 +273,7 @@ def run_simulate_calibration(args: argparse.Namespace) -> int:
         "version": 1,
         "trackloop_version": __version__,
         "seed": args.seed,
-        "config": {
-            k: (str(v) if isinstance(v, Path) else v)
-            for k, v in vars(args).items()
-            if k not in ("run",)
-        },
+        "config": config,
         "T_tcp_tool": np.asarray(scene.T_tcp_tool).tolist(),
         "T_basedrf_base": np.asarray(scene.T_basedrf_base).tolist(),
     }
@@ -181,8 +281,8 @@ def run_simulate_calibration(args: argparse.Namespace) -> int:
     with atomic_path(tpath) as tmp:
         tmp.write_text(json.dumps(truth, indent=2), encoding="utf-8")
     print(
-        f"trackloop {__version__} simulate-calibration: {samples.n} samples from the lab twin "
-        f"(seed {args.seed}, {args.frames} frames each)"
+        f"trackloop {__version__} simulate-calibration: {samples.n:,} samples from the lab twin "
+        f"(seed {args.seed}, {args.frames:,} frames each)"
     )
     print(f"wrote {args.out} and {tpath}  (elapsed {time.perf_counter() - t0:.2f} s)")
     return 0
