@@ -190,11 +190,14 @@ def test_reproduce_writes_figures_and_report(experiment_report):
 def test_bench_json(capsys):
     code, out, _ = run_cli(["bench", "--json", "--baseline-trials", "20", "--repeat", "1",
                             "--twin-repetitions", "1", "--twin-baseline-trials", "3",
-                            "--lab-repetitions", "1"], capsys)
+                            "--lab-repetitions", "1", "--calibration-samples", "2000"], capsys)
     res = json.loads(out)
     assert code == 0
     twin = res.pop("twin")
     lab = res.pop("lab")
+    cal = res.pop("calibration")
+    assert cal["samples"] == 2000 and cal["elapsed_s"] > 0 and cal["peak_rss_mb"] > 0
+    assert cal["x_error_mm"] < 0.5 and cal["x_error_deg"] < 0.1
     assert res.pop("reasons") == {}
     assert lab["repetitions"] == 1 and lab["trials"] == 308 and lab["elapsed_s"] > 0
     assert set(res) == {"trials", "engine_s", "baseline_trials", "baseline_s", "speedup"}

@@ -87,6 +87,7 @@ def no_work(monkeypatch):
         (["bench", "--twin-repetitions", "5000"], "1,540,000 twin trials (~"),
         (["bench", "--twin-baseline-trials", "1000"], "; at most 308"),
         (["bench", "--lab-repetitions", "5000"], "; at most 1,000"),
+        (["bench", "--calibration-samples", "200000"], "; at most 100,000"),
     ],
 )
 def test_caps_are_refused_before_any_work_with_the_size(args, expect, no_work, tmp_path, capsys):
@@ -247,7 +248,7 @@ def test_bench_json_has_no_nan(monkeypatch, capsys):
 
     monkeypatch.setattr(bench, "bench_engine", engine)
     code, out, _ = run_cli(["bench", "--json", "--twin-baseline-trials", "0",
-                            "--lab-repetitions", "0"], capsys)
+                            "--lab-repetitions", "0", "--calibration-samples", "0"], capsys)
     res = strict_json(out)
     assert code == 0 and res["speedup"] is None and "speedup" in res["reasons"]
 

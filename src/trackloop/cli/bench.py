@@ -8,8 +8,11 @@ import time
 from typing import Any
 
 from trackloop import __version__
+from trackloop.calibration.handeye import CalibrationOptions
 from trackloop.cli import _args
 from trackloop.studies.config import ENGINE_TRIALS_PER_S, MAX_REPETITIONS, about, preset
+
+MAX_CALIBRATION_SAMPLES = CalibrationOptions().max_samples
 
 #: Documented caps (docs/study-config.md) and the rough speeds (one core) of their estimates.
 MAX_BASELINE_TRIALS = 10_000
@@ -72,6 +75,14 @@ def register(sub: Any) -> None:
         help=f"time the lab preset with this many repetitions, at most {MAX_REPETITIONS:,} "
         "(default 20; 0 skips)",
     )
+    p.add_argument(
+        "--calibration-samples",
+        type=_args.count,
+        default=100_000,
+        metavar="N",
+        help="time `calibrate` on this many simulated pose samples, at most "
+        f"{MAX_CALIBRATION_SAMPLES:,} (default 100,000; 0 skips)",
+    )
     p.set_defaults(run=run)
 
 
@@ -119,10 +130,19 @@ def check_args(args: argparse.Namespace) -> None:
         MAX_REPETITIONS,
         repetitions_size(args.lab_repetitions),
     )
+    n = args.calibration_samples
+    _args.check_cap(
+        "--calibration-samples",
+        n,
+        MAX_CALIBRATION_SAMPLES,
+        f"{n:,} pose samples (the most one calibration takes)",
+    )
+    if 0 < n < 3:
+        _args.check_at_least("--calibration-samples", n, 3)
 
 
 def run(args: argparse.Namespace) -> int:
-    from trackloop.studies.bench import bench_engine, bench_lab, bench_twin
+    from trackloop.studies.bench import bench_calibration, bench_engine, bench_lab, bench_twin
 
     check_args(args)
     t0 = time.perf_counter()
@@ -138,6 +158,10 @@ def run(args: argparse.Namespace) -> int:
     if args.lab_repetitions > 0:
         note(f"lab preset, {args.lab_repetitions} repetitions")
         lab = bench_lab(args.lab_repetitions, args.seed)
+    cal = None
+    if args.calibration_samples > 0:
+        note(f"calibration, {args.calibration_samples:,} samples")
+        cal = bench_calibration(args.calibration_samples, args.seed)
     if args.json:
         keys = ("trials", "engine_s", "baseline_trials", "baseline_s", "speedup")
         out: dict[str, Any] = {k: res[k] for k in keys}
@@ -145,6 +169,8 @@ def run(args: argparse.Namespace) -> int:
             out["twin"] = twin
         if lab is not None:
             out["lab"] = lab
+        if cal is not None:
+            out["calibration"] = cal
         reasons: dict[str, str] = {}
         out = _args.finite_or_null(out, reasons)
         out["reasons"] = reasons
@@ -171,6 +197,12 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"  lab preset: {lab['trials']:,} trials ({lab['repetitions']} repetitions) in "
             f"{lab['elapsed_s']:.1f} s (twin engine {lab['engine_s']:.1f} s)"
+        )
+    if cal is not None:
+        print(
+            f"  calibration: {cal['samples']:,} samples ({cal['stations']:,} stations) in "
+            f"{cal['elapsed_s']:.1f} s, peak memory {cal['peak_rss_mb']:,.0f} MB; X off by "
+            f"{cal['x_error_mm']:.3f} mm / {cal['x_error_deg']:.3f} deg"
         )
     print(f"elapsed {time.perf_counter() - t0:.1f} s")
     return 0

@@ -215,3 +215,50 @@ def bench_lab(repetitions: int = 20, seed: int = 0) -> dict[str, Any]:
         "elapsed_s": time.perf_counter() - t0,
         "engine_s": res.engine_s,
     }
+
+
+def calibration_samples(n: int, seed: int = 0) -> Any:
+    """``n`` pose samples of the lab scene's ``X`` and ``Y``: robot poses spread ±25° and
+    ±300 mm about home, tracker noise of 0.1 mm and 0.02° per axis on each DRF pose."""
+    from trackloop.calibration import PoseSamples
+    from trackloop.geometry import transforms as tf
+    from trackloop.models.lab import build_scene
+
+    scene = build_scene()
+    rng = np.random.default_rng([seed, 4])
+    B = tf.compose(
+        scene.T_base_tcp_home,
+        tf.pose_from_rotvec(
+            rng.uniform(-np.radians(25), np.radians(25), (n, 3)), rng.uniform(-300, 300, (n, 3))
+        ),
+    )
+
+    def noisy(T: np.ndarray) -> np.ndarray:
+        e = tf.pose_from_rotvec(rng.normal(0, np.radians(0.02), (n, 3)), rng.normal(0, 0.1, (n, 3)))
+        return tf.compose(T, e)
+
+    G = np.broadcast_to(scene.T_tracker_basedrf, (n, 4, 4))
+    M = tf.compose(G, scene.T_basedrf_base, B, scene.T_tcp_tool)
+    return PoseSamples(B, noisy(M), noisy(np.array(G))), scene
+
+
+def bench_calibration(n: int = 100_000, seed: int = 0) -> dict[str, Any]:
+    """Time and peak memory (the process's, ``ru_maxrss``) of :func:`calibrate` on ``n``
+    samples, with the estimate's error against the scene's true ``X``."""
+    import resource
+
+    from trackloop.calibration import calibrate, pose_error
+
+    samples, scene = calibration_samples(n, seed)
+    t0 = time.perf_counter()
+    cal = calibrate(samples)
+    elapsed = time.perf_counter() - t0
+    mm, deg = pose_error(cal.T_tcp_tool, scene.T_tcp_tool)
+    return {
+        "samples": n,
+        "elapsed_s": elapsed,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "x_error_mm": mm,
+        "x_error_deg": deg,
+        "stations": cal.diversity.n_stations,
+    }
