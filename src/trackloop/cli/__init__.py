@@ -25,7 +25,15 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from trackloop.cli import bench, calibrate, replay, reproduce, simulate
+    from trackloop.cli import (
+        bench,
+        calibrate,
+        replay,
+        reproduce,
+        simulate,
+        tracker_check,
+        virtual_lab,
+    )
 
     parser = _Parser(
         prog="trackloop",
@@ -36,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(
         dest="command", metavar="COMMAND", title="commands", parser_class=_Parser
     )
-    for module in (simulate, reproduce, bench, calibrate, replay):
+    for module in (simulate, reproduce, bench, calibrate, replay, tracker_check, virtual_lab):
         module.register(sub)
     return parser
 
