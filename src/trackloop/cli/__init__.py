@@ -31,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         replay,
         reproduce,
         simulate,
+        target,
         tracker_check,
         virtual_lab,
     )
@@ -44,7 +45,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(
         dest="command", metavar="COMMAND", title="commands", parser_class=_Parser
     )
-    for module in (simulate, reproduce, bench, calibrate, replay, tracker_check, virtual_lab):
+    for module in (
+        simulate,
+        reproduce,
+        bench,
+        calibrate,
+        replay,
+        target,
+        tracker_check,
+        virtual_lab,
+    ):
         module.register(sub)
     return parser
 

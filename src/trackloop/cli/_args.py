@@ -147,12 +147,13 @@ def check_choice(option: str, value: str, names: Sequence[str]) -> None:
         raise InputError(f"{option}: expected one of {', '.join(names)}, got {value!r}")
 
 
-def console(stderr: bool = False) -> Any:
+def console(stderr: bool = False, markup: bool = True) -> Any:
     """A rich console that does not break lines when the output is not a terminal (a pipe, a
-    file, a CI log): rich would otherwise wrap at 80 columns."""
+    file, a CI log): rich would otherwise wrap at 80 columns. ``markup=False`` for text that
+    holds device messages (``[tracker]`` must not be read as a style)."""
     from rich.console import Console
 
-    c = Console(stderr=stderr, highlight=False)
+    c = Console(stderr=stderr, highlight=False, markup=markup)
     if not c.is_terminal:
         c.soft_wrap = True
     return c

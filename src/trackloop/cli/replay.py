@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     png = args.png if args.png is not None else args.log.with_suffix(".png")
     if not args.no_plot:
         refuse_overwriting_inputs({"--png": png}, {"log": args.log})
-    console = _args.console()
+    console = _args.console(markup=False)
     h = s.header
     console.print(
         f"session {s.path}: started {h.get('started')}, trackloop {h.get('trackloop_version')}"

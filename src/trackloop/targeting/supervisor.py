@@ -74,7 +74,9 @@ class SafetyLimits:
     max_spread_mm, max_spread_deg
         Tracking-quality gate: stop when the RMS spread of the frames averaged into one
         measurement exceeds these (a tool that moved while measured, a marker half hidden);
-        ``None`` switches a gate off.
+        ``None`` switches a gate off. The spread is that of single frames, so the defaults
+        (1 mm, 1°) sit well above an optical tracker's frame noise (0.1-0.2 mm; about 0.16° of
+        rotation for a 4-marker DRF of ~100 mm) and well below what a moving tool gives.
     min_markers
         Stop when the source reports fewer markers seen (``None``: not checked).
     """
@@ -85,8 +87,8 @@ class SafetyLimits:
     workspace_max_mm: tuple[float, float, float] | None = None
     divergence_moves: int = 3
     divergence_min_growth_mm: float = 0.05
-    max_spread_mm: float | None = 0.25
-    max_spread_deg: float | None = 0.25
+    max_spread_mm: float | None = 1.0
+    max_spread_deg: float | None = 1.0
     min_markers: int | None = None
 
     def __post_init__(self) -> None:

@@ -1,0 +1,222 @@
+"""`trackloop target` against `trackloop virtual-lab`, two processes over loopback: reaching the
+target, losing line of sight, a dry run, bad input, and kill -9 of either side."""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from trackloop.sessionlog import read_session
+
+TRACKLOOP = [sys.executable, "-m", "trackloop"]
+
+
+class Lab:
+    def __init__(self, proc: subprocess.Popen[str], tracker: int, robot: int, folder: Path):
+        self.proc, self.tracker, self.robot, self.folder = proc, tracker, robot, folder
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+
+
+def start_lab(folder: Path, extra: str = "", move_s: float = 0.05) -> Lab:
+    folder.mkdir(parents=True, exist_ok=True)
+    cfg = folder / "lab.toml"
+    cfg.write_text(
+        "[calibration_error]\nangle_deg = 10.0\naxis = [1.0, 1.0, 1.0]\n"
+        "[tracker_server]\nport = 0\nframes = 10\n"
+        f"[robot_server]\nport = 0\nmove_duration_s = {move_s}\n" + extra,
+        encoding="utf-8",
+    )
+    proc = subprocess.Popen(
+        [
+            *TRACKLOOP,
+            "virtual-lab",
+            "--config",
+            str(cfg),
+            "--duration",
+            "120",
+            "--write-calibration",
+            str(folder / "cal.json"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    assert proc.stdout is not None
+    lines: queue.Queue[str] = queue.Queue()
+    stdout = proc.stdout
+
+    def pump() -> None:  # the lab's output, line by line (a pipe: select cannot see buffers)
+        for line in stdout:
+            lines.put(line)
+
+    threading.Thread(target=pump, daemon=True).start()
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        try:
+            line = lines.get(timeout=0.5)
+        except queue.Empty:
+            if proc.poll() is not None:
+                break
+            continue
+        if line.startswith("ports "):
+            ports = dict(kv.split("=") for kv in line.split()[1:])
+            return Lab(proc, int(ports["tracker"]), int(ports["robot"]), folder)
+    proc.kill()
+    raise AssertionError("the virtual lab did not print its ports within 30 s")
+
+
+def target_config(lab: Lab, name: str = "target.toml", extra: str = "") -> Path:
+    cfg = lab.folder / name
+    cfg.write_text(
+        f'calibration = "cal.json"\nlog = "{name}.jsonl"\n'
+        f'[tracker]\nport = {lab.tracker}\ntarget = "TargetToTracker"\nframes = 3\n'
+        f"[robot]\nport = {lab.robot}\nmove_timeout_s = 5.0\n"
+        f'[safety]\nkinematics = "lwr4plus"\n' + extra,
+        encoding="utf-8",
+    )
+    return cfg
+
+
+def run_target(cfg: Path, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*TRACKLOOP, "target", "--config", str(cfg), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
+    lab = start_lab(tmp_path_factory.mktemp("lab"))
+    yield lab
+    lab.stop()
+
+
+def test_dry_run_sends_nothing(lab: Lab) -> None:
+    """First in this module: the lab's robot is still at its start."""
+    proc = run_target(target_config(lab, "dry.toml"), "--dry-run")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "first command T_base_tcp (not sent)" in proc.stdout
+    s = read_session(lab.folder / "dry.toml.jsonl")
+    assert s.end is not None and s.end["outcome"] == "dry run"
+    assert not [e for e in s.events if e["what"] in ("ack", "sent")]
+
+
+def test_target_reaches_the_target_over_the_wire(lab: Lab) -> None:
+    proc = run_target(target_config(lab))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "OK: reached" in proc.stdout
+    s = read_session(lab.folder / "target.toml.jsonl")
+    assert s.end is not None and s.end["outcome"] == "reached" and s.end["exit_code"] == 0
+    assert s.iterations[-1]["decision"] == "converged"
+    assert s.iterations[-1]["residual_mm"] < 0.8 and s.iterations[-1]["residual_deg"] < 0.05
+    acks = [e for e in s.events if e["what"] == "move_done"]
+    assert len(acks) == s.end["iterations"] >= 1
+    assert s.header["calibration"]["T_tcp_tool"] and s.header["config"]["rule"]["tol_mm"] == 0.8
+
+
+def test_bad_input_is_one_line_and_overwrites_nothing(lab: Lab) -> None:
+    cfg = target_config(lab, "bad.toml", "[loop]\ntol_mm = -1\n")
+    proc = run_target(cfg)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert "loop.tol_mm" in proc.stderr and "Traceback" not in proc.stderr
+    good = target_config(lab, "again.toml")
+    log = lab.folder / "again.toml.jsonl"
+    log.write_text("keep me\n", encoding="utf-8")
+    proc = run_target(good)
+    assert proc.returncode == 2 and "never overwritten" in proc.stderr
+    assert log.read_text(encoding="utf-8") == "keep me\n"
+
+
+def test_line_of_sight_lost_when_the_drf_turns_away(tmp_path: Path) -> None:
+    lab = start_lab(tmp_path, "[scene]\ndrf_faces_away = true\n")
+    try:
+        cfg = target_config(lab, extra="max_step_deg = 120.0\nmax_step_mm = 50.0\n")
+        proc = run_target(cfg)
+    finally:
+        lab.stop()
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    assert "tracking lost" in proc.stdout
+    s = read_session(tmp_path / "target.toml.jsonl")
+    assert s.end is not None and s.end["outcome"] == "tracking lost"
+
+
+def test_kill_9_of_target_leaves_a_log_that_replays(tmp_path: Path) -> None:
+    lab = start_lab(tmp_path, move_s=0.4)
+    try:
+        cfg = target_config(lab, extra="", name="k.toml")
+        # an unreachable threshold: the run goes on until it is killed
+        cfg.write_text(cfg.read_text() + "[loop]\ntol_mm = 1e-6\n", encoding="utf-8")
+        proc = subprocess.Popen(
+            [*TRACKLOOP, "target", "--config", str(cfg)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        log = tmp_path / "k.toml.jsonl"
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and (
+            not log.exists() or log.read_bytes().count(b'"kind":"iteration"') < 3
+        ):
+            time.sleep(0.01)
+        time.sleep(0.2)  # mid-move
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        lab.stop()
+    s = read_session(log)
+    assert s.end is None and len(s.iterations) >= 3
+    assert [it["moves"] for it in s.iterations] == list(range(len(s.iterations)))
+    replay = subprocess.run(
+        [*TRACKLOOP, "replay", str(log)], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert replay.returncode == 0 and "no end line" in replay.stdout
+
+
+def test_killing_the_lab_mid_move_ends_the_run_within_its_timeout(tmp_path: Path) -> None:
+    lab = start_lab(tmp_path, move_s=1.0)
+    cfg = target_config(lab, name="d.toml")
+    cfg.write_text(cfg.read_text() + "[loop]\ntol_mm = 1e-6\n", encoding="utf-8")
+    proc = subprocess.Popen(
+        [*TRACKLOOP, "target", "--config", str(cfg)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    log = tmp_path / "d.toml.jsonl"
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline and (
+        not log.exists() or b'"what":"sent"' not in log.read_bytes()
+    ):
+        time.sleep(0.01)
+    lab.proc.send_signal(signal.SIGKILL)
+    killed = time.monotonic()
+    lab.proc.wait(timeout=30)
+    out, err = proc.communicate(timeout=30)
+    elapsed = time.monotonic() - killed
+    assert proc.returncode in (3, 6), out + err
+    assert elapsed < 5.0 + 5.0  # the move timeout of the config, and process exit
+    s = read_session(log)
+    assert s.end is not None and s.end["outcome"] in ("robot error", "tracking lost")
+    n_sent = sum(1 for e in s.events if e["what"] == "sent")
+    n_moves = sum(1 for it in s.iterations if it["decision"] == "move")
+    assert n_sent <= n_moves  # nothing sent beyond what the log shows as commanded
+    assert os.path.getsize(log) > 0
