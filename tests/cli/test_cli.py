@@ -190,12 +190,17 @@ def test_reproduce_writes_figures_and_report(experiment_report):
 def test_bench_json(capsys):
     code, out, _ = run_cli(["bench", "--json", "--baseline-trials", "20", "--repeat", "1",
                             "--twin-repetitions", "1", "--twin-baseline-trials", "3",
-                            "--lab-repetitions", "1", "--calibration-samples", "2000"], capsys)
+                            "--lab-repetitions", "1", "--calibration-samples", "2000",
+                            "--wire-iterations", "20"], capsys)
     res = json.loads(out)
     assert code == 0
     twin = res.pop("twin")
     lab = res.pop("lab")
     cal = res.pop("calibration")
+    wire = res.pop("wire")
+    assert wire["iterations"] == 20
+    assert 0 < wire["round_trip_median_ms"] <= wire["round_trip_p99_ms"]
+    assert 0 < wire["supervisor_median_ms"] < wire["round_trip_median_ms"] * 10
     assert cal["samples"] == 2000 and cal["elapsed_s"] > 0 and cal["peak_rss_mb"] > 0
     assert cal["x_error_mm"] < 0.5 and cal["x_error_deg"] < 0.1
     assert res.pop("reasons") == {}

@@ -13,6 +13,7 @@ from trackloop.cli import _args
 from trackloop.studies.config import ENGINE_TRIALS_PER_S, MAX_REPETITIONS, about, preset
 
 MAX_CALIBRATION_SAMPLES = CalibrationOptions().max_samples
+MAX_WIRE_ITERATIONS = 10_000
 
 #: Documented caps (docs/study-config.md) and the rough speeds (one core) of their estimates.
 MAX_BASELINE_TRIALS = 10_000
@@ -83,6 +84,14 @@ def register(sub: Any) -> None:
         help="time `calibrate` on this many simulated pose samples, at most "
         f"{MAX_CALIBRATION_SAMPLES:,} (default 100,000; 0 skips)",
     )
+    p.add_argument(
+        "--wire-iterations",
+        type=_args.count,
+        default=200,
+        metavar="N",
+        help="measure + command iterations over loopback against an in-process virtual lab, "
+        f"at most {MAX_WIRE_ITERATIONS:,} (default 200; 0 skips)",
+    )
     p.set_defaults(run=run)
 
 
@@ -139,10 +148,23 @@ def check_args(args: argparse.Namespace) -> None:
     )
     if 0 < n < 3:
         _args.check_at_least("--calibration-samples", n, 3)
+    n = args.wire_iterations
+    _args.check_cap(
+        "--wire-iterations",
+        n,
+        MAX_WIRE_ITERATIONS,
+        f"{n:,} loopback iterations ({about(n * 0.01)} at ~10 ms each)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    from trackloop.studies.bench import bench_calibration, bench_engine, bench_lab, bench_twin
+    from trackloop.studies.bench import (
+        bench_calibration,
+        bench_engine,
+        bench_lab,
+        bench_twin,
+        bench_wire,
+    )
 
     check_args(args)
     t0 = time.perf_counter()
@@ -162,6 +184,10 @@ def run(args: argparse.Namespace) -> int:
     if args.calibration_samples > 0:
         note(f"calibration, {args.calibration_samples:,} samples")
         cal = bench_calibration(args.calibration_samples, args.seed)
+    wire = None
+    if args.wire_iterations > 0:
+        note(f"wire, {args.wire_iterations} iterations over loopback")
+        wire = bench_wire(args.wire_iterations)
     if args.json:
         keys = ("trials", "engine_s", "baseline_trials", "baseline_s", "speedup")
         out: dict[str, Any] = {k: res[k] for k in keys}
@@ -171,6 +197,8 @@ def run(args: argparse.Namespace) -> int:
             out["lab"] = lab
         if cal is not None:
             out["calibration"] = cal
+        if wire is not None:
+            out["wire"] = wire
         reasons: dict[str, str] = {}
         out = _args.finite_or_null(out, reasons)
         out["reasons"] = reasons
@@ -203,6 +231,14 @@ def run(args: argparse.Namespace) -> int:
             f"  calibration: {cal['samples']:,} samples ({cal['stations']:,} stations) in "
             f"{cal['elapsed_s']:.1f} s, peak memory {cal['peak_rss_mb']:,.0f} MB; X off by "
             f"{cal['x_error_mm']:.3f} mm / {cal['x_error_deg']:.3f} deg"
+        )
+    if wire is not None:
+        print(
+            f"  wire: measure + command over loopback, median {wire['round_trip_median_ms']:.1f}"
+            f" ms, p99 {wire['round_trip_p99_ms']:.1f} ms ({wire['iterations']} iterations, "
+            f"tracker at {wire['tracker_rate_hz']:g} Hz); supervisor "
+            f"{wire['supervisor_median_ms']:.2f} ms median, p99 "
+            f"{wire['supervisor_p99_ms']:.2f} ms"
         )
     print(f"elapsed {time.perf_counter() - t0:.1f} s")
     return 0

@@ -262,3 +262,72 @@ def bench_calibration(n: int = 100_000, seed: int = 0) -> dict[str, Any]:
         "x_error_deg": deg,
         "stations": cal.diversity.n_stations,
     }
+
+
+def bench_wire(iterations: int = 200, rate_hz: float = 200.0) -> dict[str, Any]:
+    """One measure + command iteration over loopback, and the supervisor's overhead.
+
+    A :class:`~trackloop.hardware.virtual_lab.VirtualLab` (in this process, ports 0, moves that
+    take no time, the tracker stream at ``rate_hz``) serves the tracker and the robot; the
+    iteration is ``IgtlTracker.measure()`` (waits for the next new frame) then
+    ``IgtlRobot.move()`` of a 0.1 mm step (TGT, ACK, settled STATUS). The supervisor's time is
+    its three checks per iteration (measurement gate, divergence, command with the kinematic
+    model's reachability), measured apart from the wire.
+    """
+    from dataclasses import replace
+
+    from trackloop.geometry import transforms as tf
+    from trackloop.hardware.robot_link import IgtlRobot, RobotLinkConfig
+    from trackloop.hardware.tracker_link import IgtlTracker
+    from trackloop.hardware.virtual_lab import VirtualLab, VirtualLabConfig
+    from trackloop.targeting.supervisor import SafetyLimits, Supervisor
+
+    base = VirtualLabConfig()
+    cfg = replace(
+        base,
+        tracker_server=replace(base.tracker_server, port=0, rate_hz=rate_hz),
+        robot_server=replace(base.robot_server, port=0, move_duration_s=0.0, rate_hz=rate_hz),
+    )
+    lab = VirtualLab(cfg)
+    try:
+        tracker = IgtlTracker(port=lab.tracker_port)
+        robot = IgtlRobot(RobotLinkConfig(port=lab.robot_port))
+        try:
+            wire: list[float] = []
+            B = robot.pose()
+            for k in range(iterations):
+                step = tf.make_pose(np.eye(3), [0.1 if k % 2 == 0 else -0.1, 0.0, 0.0])
+                t0 = time.perf_counter()
+                m = tracker.measure()
+                robot.move(B @ step)
+                wire.append(time.perf_counter() - t0)
+                B = robot.pose()
+                if m is None:
+                    raise RuntimeError("bench: the virtual lab's tool went out of view")
+            assert m is not None
+            sup = Supervisor(SafetyLimits(), lab.scene.robot)
+            q = robot.joints()
+            checks: list[float] = []
+            for k in range(iterations):
+                step = tf.make_pose(np.eye(3), [0.1 if k % 2 == 0 else -0.1, 0.0, 0.0])
+                t0 = time.perf_counter()
+                sup.check_measurement(m, k)
+                sup.observe_residual(1.0, k)
+                sup.check_command(B, B @ step, k, q)
+                checks.append(time.perf_counter() - t0)
+        finally:
+            tracker.close()
+            robot.close()
+    finally:
+        lab.close()
+    w = np.asarray(wire) * 1e3
+    c = np.asarray(checks) * 1e3
+    return {
+        "iterations": iterations,
+        "tracker_rate_hz": rate_hz,
+        "round_trip_median_ms": float(np.median(w)),
+        "round_trip_p99_ms": float(np.percentile(w, 99)),
+        "supervisor_median_ms": float(np.median(c)),
+        "supervisor_p99_ms": float(np.percentile(c, 99)),
+        "supervisor_share": float(np.median(c) / np.median(w)),
+    }
