@@ -45,6 +45,7 @@ from trackloop.hardware.tracker_link import (
     average_poses,
     averaged_measurement,
 )
+from trackloop.hardware.transport import report_event
 from trackloop.targeting import checks
 from trackloop.targeting.protocols import Measurement
 from trackloop.validate import is_number, is_whole
@@ -173,13 +174,7 @@ class NdiTracker:
         return f"NdiTracker({self.kind}, tool={self.source or '?'}, {state})"
 
     def _event(self, what: str, message: str) -> None:
-        log.info("%s: %s", what, message)
-        if self._on_event is None:
-            return
-        try:
-            self._on_event(what, message)
-        except Exception:
-            log.exception("on_event raised on %s", what)
+        report_event(log, self._on_event, what, message)
 
     # -- device -------------------------------------------------------------------------------
 

@@ -64,7 +64,7 @@ from trackloop.hardware.igtl import (
     encode_string,
     encode_transform,
 )
-from trackloop.hardware.transport import IgtlStream, connect
+from trackloop.hardware.transport import IgtlStream, connect, report_event
 from trackloop.validate import is_number, is_whole
 
 __all__ = [
@@ -428,13 +428,7 @@ class IgtlRobot:
     # ---------------------------------------------------------------- helpers
 
     def _emit(self, what: str, message: str) -> None:
-        log.info("%s: %s: %s", self._name, what, message)
-        if self.on_event is None:
-            return
-        try:
-            self.on_event(what, message)
-        except Exception:
-            log.exception("%s: on_event raised on %s", self._name, what)
+        report_event(log, self.on_event, what, message, self._name)
 
     def _next_id(self) -> int:
         with self._id_lock:

@@ -65,7 +65,7 @@ from numpy.typing import ArrayLike, NDArray
 from trackloop.errors import InputError, NoMeasurement, NotRigidError
 from trackloop.geometry import transforms as tf
 from trackloop.hardware.igtl import IgtlError, Message, Transform, encode_request
-from trackloop.hardware.transport import IgtlStream, connect
+from trackloop.hardware.transport import IgtlStream, connect, report_event
 from trackloop.targeting import checks
 from trackloop.targeting.protocols import Measurement
 from trackloop.validate import is_number, is_whole
@@ -624,13 +624,7 @@ class IgtlTracker:
     # -- events -------------------------------------------------------------------------------
 
     def _event(self, what: str, message: str) -> None:
-        log.info("%s: %s", what, message)
-        if self._on_event is None:
-            return
-        try:
-            self._on_event(what, message)
-        except Exception:
-            log.exception("on_event raised on %s", what)
+        report_event(log, self._on_event, what, message)
 
     # -- connection ---------------------------------------------------------------------------
 

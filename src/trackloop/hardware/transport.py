@@ -54,7 +54,7 @@ from trackloop.hardware.igtl import (
     decode_header,
 )
 
-__all__ = ["DEFAULT_MESSAGE_TIMEOUT_S", "IgtlServer", "IgtlStream", "connect"]
+__all__ = ["DEFAULT_MESSAGE_TIMEOUT_S", "IgtlServer", "IgtlStream", "connect", "report_event"]
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +62,25 @@ log = logging.getLogger(__name__)
 DEFAULT_MESSAGE_TIMEOUT_S: Final[float] = 1.0
 _RECV_SIZE = 65536
 _SEND_FLAGS = getattr(socket, "MSG_NOSIGNAL", 0)
+
+
+def report_event(
+    logger: logging.Logger,
+    on_event: Callable[[str, str], None] | None,
+    what: str,
+    message: str,
+    name: str = "",
+) -> None:
+    """Log a link event (``name`` before it in the log line) and hand it to the link's
+    ``on_event(what, message)`` callback (a session log, a live display); what the callback
+    raises is logged, never propagated into the link."""
+    logger.info("%s%s: %s", f"{name}: " if name else "", what, message)
+    if on_event is None:
+        return
+    try:
+        on_event(what, message)
+    except Exception:
+        logger.exception("on_event raised on %s", what)
 
 
 def _wait(sock: socket.socket, write: bool, timeout_s: float) -> bool:
