@@ -52,6 +52,7 @@ from scipy.spatial.transform import Rotation
 
 from trackloop.errors import InputError, TrackloopError
 from trackloop.geometry import transforms as tf
+from trackloop.geometry.quat import qmul
 from trackloop.validate import number, whole
 
 Array: TypeAlias = NDArray[np.float64]
@@ -697,7 +698,7 @@ class _ResidualKernel:
     def stacked(self, X: Array, Y: Array) -> Array:
         qX, qY = _quat(X[:3, :3]), _quat(Y[:3, :3])
         # R_P^T R_A = R_X^T R_B^T R_Y^T R_A: constants multiply from the left as 4x4 matrices.
-        q = _qleft(_qconj(qX)) @ _qmul_soa(self.qB_conj, _qleft(_qconj(qY)) @ self.qA)
+        q = _qleft(_qconj(qX)) @ qmul(self.qB_conj, _qleft(_qconj(qY)) @ self.qA)
         t = X[:3, 3]
         RBt = self.RB[:, 0] * t[0] + self.RB[:, 1] * t[1] + self.RB[:, 2] * t[2] + self.tB
         out = np.empty((6, self.tA.shape[1]))
@@ -725,18 +726,6 @@ def _qleft(a: Array) -> Array:
     """The 4x4 matrix ``L`` with ``L @ b = a ⊗ b`` for quaternions (w, x, y, z)."""
     w, x, y, z = a
     return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
-
-
-def _qmul_soa(a: Array, b: Array) -> Array:
-    """Hamilton products of quaternions stored (4, n)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[0] = aw * bw - ax * bx - ay * by - az * bz
-    out[1] = aw * bx + ax * bw + ay * bz - az * by
-    out[2] = aw * by - ax * bz + ay * bw + az * bx
-    out[3] = aw * bz + ax * by - ay * bx + az * bw
-    return out
 
 
 def _qlog_soa(q: Array) -> Array:

@@ -65,7 +65,8 @@ class QuatPoses:
         return QuatPoses(np.take(self.q, idx, axis=1), np.take(self.t, idx, axis=1))
 
 
-def _qmul(a: Array, b: Array) -> Array:
+def qmul(a: Array, b: Array) -> Array:
+    """Hamilton products ``a ⊗ b`` of quaternions stored (4, n), scalar first (broadcasts)."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
@@ -95,7 +96,7 @@ def rotate(q: Array, v: Array) -> Array:
 
 def compose(a: QuatPoses, b: QuatPoses) -> QuatPoses:
     """``a @ b`` for each pose of the batch (broadcasting a batch of 1 against n)."""
-    q = _qmul(a.q, b.q)
+    q = qmul(a.q, b.q)
     return QuatPoses(q, a.t + rotate(a.q, b.t))
 
 
@@ -108,13 +109,13 @@ def inverse(a: QuatPoses) -> QuatPoses:
 def relative(a: QuatPoses, b: QuatPoses) -> QuatPoses:
     """``a^-1 @ b`` fused (one rotation instead of two)."""
     qc = a.q * np.array([[1.0], [-1.0], [-1.0], [-1.0]])
-    return QuatPoses(_qmul(qc, b.q), rotate(qc, b.t - a.t))
+    return QuatPoses(qmul(qc, b.q), rotate(qc, b.t - a.t))
 
 
 def conjugate(a: QuatPoses, b: QuatPoses) -> QuatPoses:
     """``a @ b @ a^-1`` fused: ``q = q_a q_b q_a*``, ``t = t_a + R_a t_b - R_q t_a``."""
     qc = a.q * np.array([[1.0], [-1.0], [-1.0], [-1.0]])
-    q = _qmul(_qmul(a.q, b.q), qc)
+    q = qmul(qmul(a.q, b.q), qc)
     return QuatPoses(q, a.t + rotate(a.q, b.t) - rotate(q, a.t))
 
 
