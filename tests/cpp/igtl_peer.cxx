@@ -1,5 +1,5 @@
 // igtl_peer: an OpenIGTLink peer built on the reference C++ library (libOpenIGTLink), used by
-// trackloop's interop tests (tests/hardware/test_igtl_cpp.py).
+// trackloop's interop tests (tests/hardware/test_igtl_cpp.py, tests/hardware/test_interop_lab.py).
 //
 // Everything that the library can do is done by the library: packing and unpacking of the
 // header, of TRANSFORM / STATUS / STRING / query bodies, the CRC-64 (crc64() from igtl_util.h
@@ -12,7 +12,8 @@
 // hands the content to the library as a version 1 message.
 //
 // The listening socket of `receive` is made here (POSIX), bound to the given address only:
-// igtl::ServerSocket binds every interface, and the tests listen on 127.0.0.1 alone.
+// igtl::ServerSocket binds every interface, and the tests listen on 127.0.0.1 alone. `read` uses
+// the library's ClientSocket (connect, send, Receive with its receive timeout).
 //
 // Modes (all values on the command line; numbers in decimal):
 //   pack-transform DEVICE SEC FRAC V0..V11          hex of a v1 TRANSFORM packed by the library
@@ -24,10 +25,19 @@
 //                                                   connect, send COUNT TRANSFORMs (message i
 //                                                   has timestamp fraction FRAC + i and, in v2,
 //                                                   message id i), then close
-//   receive HOST PORT N TIMEOUT_MS                  listen on HOST:PORT (0: any free port),
+//   receive HOST PORT N TIMEOUT_MS [DEVICE V0..V11]  listen on HOST:PORT (0: any free port),
 //                                                   print {"listening": port}, accept one
-//                                                   client, print one JSON line per message
-//                                                   for N messages, exit
+//                                                   client, (with DEVICE: send it one v1
+//                                                   TRANSFORM DEVICE of V0..V11, e.g. a robot's
+//                                                   CURRENT_POSITION), print one JSON line per
+//                                                   message for N messages, exit
+//   read HOST PORT N TIMEOUT_MS [QUERY_VERSION [QUERY_DEVICE]]
+//                                                   connect to HOST:PORT as a client (the
+//                                                   library's ClientSocket), (with
+//                                                   QUERY_VERSION 1 or 2: first send a
+//                                                   GET_STATUS QUERY_DEVICE, default "", of that
+//                                                   header version), print one JSON line per
+//                                                   message for N messages, close, exit
 // Exit status: 0 done, 1 runtime failure (message on stderr), 2 usage error.
 
 #include <arpa/inet.h>
@@ -41,6 +51,8 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <ctime>
+#include <functional>
 #include <map>
 #include <string>
 #include <vector>
@@ -426,12 +438,48 @@ void print_message(const unsigned char* header, const std::vector<unsigned char>
   std::fflush(stdout);
 }
 
+// Reads n messages with `recv_exact` (false: the peer closed) and prints each (print_message).
+void read_and_print(unsigned long long n, const std::function<bool(void*, size_t)>& recv_exact_fn) {
+  for (unsigned long long i = 0; i < n; ++i) {
+    unsigned char header[kHeaderSize];
+    if (!recv_exact_fn(header, kHeaderSize)) fail("peer closed before all messages came");
+    igtl_header h;
+    std::memcpy(&h, header, kHeaderSize);
+    igtl_header_convert_byte_order(&h);
+    if (h.body_size > (1u << 20)) fail("body size over 1 MiB");
+    std::vector<unsigned char> body(h.body_size);
+    if (h.body_size > 0 && !recv_exact_fn(body.data(), body.size())) {
+      fail("peer closed in the middle of a message");
+    }
+    print_message(header, body);
+  }
+}
+
+void send_all(int fd, const void* data, size_t n) {
+  const unsigned char* p = static_cast<const unsigned char*>(data);
+  size_t sent = 0;
+  while (sent < n) {
+    ssize_t k = send(fd, p + sent, n - sent, MSG_NOSIGNAL);
+    if (k < 0 && errno == EINTR) continue;
+    if (k <= 0) fail(std::string("send: ") + std::strerror(errno));
+    sent += static_cast<size_t>(k);
+  }
+}
+
 int cmd_receive(int argc, char** argv) {
-  if (argc != 6) usage("receive HOST PORT N TIMEOUT_MS");
+  if (argc != 6 && argc != 19) usage("receive HOST PORT N TIMEOUT_MS [DEVICE V0..V11]");
   const char* host = argv[2];
   const int port = static_cast<int>(to_ull(argv[3]));
   const unsigned long long n = to_ull(argv[4]);
   const int timeout_ms = static_cast<int>(to_ull(argv[5]));
+  igtl::TransformMessage::Pointer greeting;
+  if (argc == 19) {  // packed before listening: a usage error must not leave a client waiting
+    greeting = igtl::TransformMessage::New();
+    greeting->SetDeviceName(argv[6]);
+    greeting->SetTimeStamp(static_cast<unsigned>(std::time(nullptr)), 0);
+    set_matrix(greeting, argv + 7);
+    greeting->Pack();
+  }
 
   sockaddr_in addr{};
   addr.sin_family = AF_INET;
@@ -451,21 +499,54 @@ int cmd_receive(int argc, char** argv) {
   int fd = accept(lfd, nullptr, nullptr);
   if (fd < 0) fail(std::string("accept: ") + std::strerror(errno));
   close(lfd);
+  if (greeting) send_all(fd, greeting->GetPackPointer(), static_cast<size_t>(greeting->GetPackSize()));
 
-  for (unsigned long long i = 0; i < n; ++i) {
-    unsigned char header[kHeaderSize];
-    if (!recv_exact(fd, header, kHeaderSize, timeout_ms)) fail("client closed before all messages came");
-    igtl_header h;
-    std::memcpy(&h, header, kHeaderSize);
-    igtl_header_convert_byte_order(&h);
-    if (h.body_size > (1u << 20)) fail("body size over 1 MiB");
-    std::vector<unsigned char> body(h.body_size);
-    if (h.body_size > 0 && !recv_exact(fd, body.data(), body.size(), timeout_ms)) {
-      fail("client closed in the middle of a message");
-    }
-    print_message(header, body);
-  }
+  read_and_print(n, [fd, timeout_ms](void* buf, size_t size) { return recv_exact(fd, buf, size, timeout_ms); });
   close(fd);
+  return 0;
+}
+
+int cmd_read(int argc, char** argv) {
+  if (argc < 6 || argc > 8) usage("read HOST PORT N TIMEOUT_MS [QUERY_VERSION [QUERY_DEVICE]]");
+  const char* host = argv[2];
+  const int port = static_cast<int>(to_ull(argv[3]));
+  const unsigned long long n = to_ull(argv[4]);
+  const int timeout_ms = static_cast<int>(to_ull(argv[5]));
+  const unsigned long long query_version = argc >= 7 ? to_ull(argv[6]) : 0;
+  const char* query_device = argc == 8 ? argv[7] : "";
+  if (argc >= 7 && query_version != 1 && query_version != 2) usage("QUERY_VERSION must be 1 or 2");
+  if (timeout_ms <= 0) usage("TIMEOUT_MS must be positive");
+
+  igtl::ClientSocket::Pointer sock = igtl::ClientSocket::New();
+  if (sock->ConnectToServer(host, port) != 0) fail(std::string("cannot connect to ") + host + ":" + argv[3]);
+  sock->SetReceiveTimeout(timeout_ms);
+  if (query_version != 0) {
+    igtl::GetStatusMessage::Pointer q = igtl::GetStatusMessage::New();
+    q->SetDeviceName(query_device);
+    q->SetTimeStamp(static_cast<unsigned>(std::time(nullptr)), 0);
+    q->Pack();
+    int ok;
+    if (query_version == 1) {
+      ok = sock->Send(q->GetPackPointer(), q->GetPackSize());
+    } else {
+      std::vector<unsigned char> wire = to_v2(q, std::map<std::string, std::string>(), 0);
+      ok = sock->Send(wire.data(), static_cast<int>(wire.size()));
+    }
+    if (!ok) fail("send failed");
+  }
+  igtl::ClientSocket* s = sock.GetPointer();
+  read_and_print(n, [s](void* buf, size_t size) {
+    char* p = static_cast<char*>(buf);
+    size_t got = 0;
+    while (got < size) {  // the library's Receive reads less than asked when a timeout is set
+      int k = s->Receive(p + got, static_cast<int>(size - got));
+      if (k < 0) fail("timed out waiting for data");
+      if (k == 0) return false;
+      got += static_cast<size_t>(k);
+    }
+    return true;
+  });
+  sock->CloseSocket();
   return 0;
 }
 
@@ -479,5 +560,6 @@ int main(int argc, char** argv) {
   }
   if (mode == "send-transform") return cmd_send_transform(argc, argv);
   if (mode == "receive") return cmd_receive(argc, argv);
+  if (mode == "read") return cmd_read(argc, argv);
   usage("unknown mode " + mode);
 }
