@@ -29,7 +29,7 @@ from trackloop.targeting import checks
 from trackloop.targeting.loop import IterationRecord, LoopResult, TargetingLoop
 from trackloop.targeting.stopping import Decision, StopRule
 from trackloop.targeting.supervisor import SafetyLimits, Supervisor
-from trackloop.validate import number
+from trackloop.validate import number, whole
 
 Array = NDArray[np.float64]
 
@@ -166,8 +166,6 @@ class TargetConfig:
                 f"{source}: target.rotvec_deg / translation_mm: only with source = 'pose'"
             )
         frames = t.get("frames", 10)
-        from trackloop.validate import whole
-
         frames = _prefixed(
             f"{source}: target", lambda: whole(frames, "frames", minimum=1, maximum=10_000)
         )
