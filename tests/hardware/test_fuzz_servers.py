@@ -66,6 +66,7 @@ from trackloop.hardware.virtual_lab import (
     TrackerServerSettings,
     VirtualLab,
     VirtualLabConfig,
+    lab_twin,
 )
 from trackloop.models import robot_twin as twin
 from trackloop.models.lab import build_scene
@@ -346,17 +347,7 @@ NAN_POSE[:3, :] = np.nan
 
 
 def make_twin(seed: int = 3) -> twin.TwinRobot:
-    scene = build_scene()
-    errors = twin.ACCURACY_PRESETS["paper_lwr4plus"]
-    arm = twin.sample_true_robot(scene.robot, errors, np.random.default_rng([seed, 1]))
-    return twin.TwinRobot(
-        scene.robot,
-        arm,
-        scene.q_home,
-        np.random.default_rng([seed, 2]),
-        errors.repeat_sigma_mm,
-        errors.repeat_sigma_deg,
-    )
+    return lab_twin(build_scene(), seed=seed)
 
 
 def nudge(T: np.ndarray, mm: float = 5.0) -> np.ndarray:

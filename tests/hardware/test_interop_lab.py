@@ -53,6 +53,7 @@ from trackloop.hardware.virtual_lab import (
     TrackerServerSettings,
     VirtualLab,
     VirtualLabConfig,
+    lab_twin,
 )
 from trackloop.models import robot_twin as twin
 from trackloop.models.kinematics import fk
@@ -238,17 +239,7 @@ def test_the_library_reads_the_lab_tracker_stream_crc_checked_with_the_values_se
 
 
 def make_twin(seed: int = 2) -> twin.TwinRobot:
-    scene = build_scene()
-    errors = twin.ACCURACY_PRESETS["paper_lwr4plus"]
-    arm = twin.sample_true_robot(scene.robot, errors, np.random.default_rng([seed, 1]))
-    return twin.TwinRobot(
-        scene.robot,
-        arm,
-        scene.q_home,
-        np.random.default_rng([seed, 2]),
-        errors.repeat_sigma_mm,
-        errors.repeat_sigma_deg,
-    )
+    return lab_twin(build_scene(), seed=seed)
 
 
 def test_the_library_reads_the_robot_stream_while_the_client_moves_the_arm(peer: Path):

@@ -40,6 +40,7 @@ from trackloop.hardware.robot_link import (
 )
 from trackloop.hardware.robot_server import Fault, RobotServer
 from trackloop.hardware.transport import IgtlServer, IgtlStream, connect
+from trackloop.hardware.virtual_lab import lab_twin
 from trackloop.models import robot_twin as twin
 from trackloop.models import tracker as trk
 from trackloop.models.lab import build_scene
@@ -56,12 +57,7 @@ def scene():
 
 
 def make_twin(scene, seed: int = 1) -> twin.TwinRobot:
-    errors = twin.ACCURACY_PRESETS["paper_lwr4plus"]
-    arm = twin.sample_true_robot(scene.robot, errors, np.random.default_rng([seed, 1]))
-    return twin.TwinRobot(
-        scene.robot, arm, scene.q_home, np.random.default_rng([seed, 2]),
-        errors.repeat_sigma_mm, errors.repeat_sigma_deg,
-    )
+    return lab_twin(scene, seed=seed)
 
 
 @pytest.fixture

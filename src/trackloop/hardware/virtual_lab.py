@@ -383,6 +383,21 @@ def load_config(path: str | os.PathLike[str]) -> VirtualLabConfig:
 # --------------------------------------------------------------------------------------------
 
 
+def lab_twin(scene: LabScene, errors: str = "paper_lwr4plus", seed: int = 0) -> twin.TwinRobot:
+    """The twin arm of ``scene`` at its home joints: a true arm drawn from the kinematic-error
+    preset ``errors`` (seed ``[seed, 1]``) and its repeatability scatter (seed ``[seed, 2]``)."""
+    e = twin.ACCURACY_PRESETS[errors]
+    arm = twin.sample_true_robot(scene.robot, e, np.random.default_rng([seed, 1]))
+    return twin.TwinRobot(
+        scene.robot,
+        arm,
+        scene.q_home,
+        np.random.default_rng([seed, 2]),
+        e.repeat_sigma_mm,
+        e.repeat_sigma_deg,
+    )
+
+
 def lab_scene(settings: SceneSettings | None = None) -> LabScene:
     """The lab scene of ``settings``, its target moved and turned as they say."""
     s = settings if settings is not None else SceneSettings()
@@ -714,16 +729,7 @@ class VirtualLab:
         self.config = cfg
         s = cfg.scene
         self.scene = lab_scene(s)
-        errors = twin.ACCURACY_PRESETS[s.errors]
-        arm = twin.sample_true_robot(self.scene.robot, errors, np.random.default_rng([s.seed, 1]))
-        self.twin = twin.TwinRobot(
-            self.scene.robot,
-            arm,
-            self.scene.q_home,
-            np.random.default_rng([s.seed, 2]),
-            errors.repeat_sigma_mm,
-            errors.repeat_sigma_deg,
-        )
+        self.twin = lab_twin(self.scene, s.errors, s.seed)
         self.N = calibration_error_pose(cfg.calibration_error)
         r = cfg.robot_server
         self.robot_server = RobotServer(
