@@ -68,6 +68,12 @@ OUTCOMES: dict[Decision, Outcome] = {
     Decision.ROBOT_ERROR: Outcome.ROBOT_ERROR,
     Decision.BAD_COMMAND: Outcome.SAFETY,
     Decision.SAFETY_STOP: Outcome.SAFETY,
+    Decision.TRACKING_FROZEN: Outcome.TRACKING_LOST,
+    Decision.ROBOT_DID_NOT_FOLLOW: Outcome.ROBOT_ERROR,
+    Decision.TOOL_MOVED: Outcome.SAFETY,
+    Decision.UNCOMMANDED_MOTION: Outcome.SAFETY,
+    Decision.MODEL_MISMATCH: Outcome.SAFETY,
+    Decision.DRY_RUN: Outcome.DRY_RUN,
 }
 
 _TOP_KEYS = (

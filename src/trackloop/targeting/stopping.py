@@ -31,6 +31,13 @@ class Decision(IntEnum):
     BAD_COMMAND = 8  # the command computed is not a rigid 4x4 pose (a bug): never sent
     SAFETY_STOP = 9  # the safety supervisor refused a command or stopped the session
     ROBOT_ERROR = 10  # the robot link failed (timeout, error status, dropped connection)
+    # the motion checks (trackloop.targeting.motion): what the tracker saw of a move
+    TRACKING_FROZEN = 11  # the tool pose did not change by a bit although the robot moved
+    ROBOT_DID_NOT_FOLLOW = 12  # the robot reports a move the tool did not make, or stopped short
+    TOOL_MOVED = 13  # the measured tool motion contradicts the commanded TCP motion
+    UNCOMMANDED_MOTION = 14  # the robot moved while no command of ours was in flight
+    MODEL_MISMATCH = 15  # most motions disagree with the commanded ones (scale, robot model)
+    DRY_RUN = 16  # the first command was computed and checked, and not sent
 
     @property
     def label(self) -> str:

@@ -279,6 +279,10 @@ class Corrector:
         self.updates = np.zeros(self.n, dtype=np.int32)  # estimates adopted
         self.rejected = np.zeros(self.n, dtype=np.int32)  # pairs refused as inconsistent
         self.fallbacks = np.zeros(self.n, dtype=np.int32)  # estimates dropped after a bad step
+        #: Trials whose measured motions contradict the commanded ones beyond what noise
+        #: explains, pair after pair (a tracker scale, a robot model error): the loop and the
+        #: engines stop them with ``model_mismatch`` (:meth:`model_error_message` says why).
+        self.model_error = np.zeros(self.n, dtype=bool)
 
     def correct(self, ids: Ids, B: Array, M: Array, R: Array, moves: int) -> Array:
         """The TCP moves ``C_j`` (k, 4, 4) of trials ``ids`` from ``B_j``, ``M_j``, ``R_j``."""
@@ -297,6 +301,10 @@ class Corrector:
     def uncertainty(self) -> tuple[Array, Array] | None:
         """Standard deviations (rad, mm) per axis of :meth:`estimate`; ``None`` if unknown."""
         return None
+
+    def model_error_message(self, i: int) -> str:
+        """Why trial ``i`` is flagged in :attr:`model_error`, for people (``""`` if it is not)."""
+        return ""
 
 
 # --- online refinement -------------------------------------------------------------------
