@@ -25,6 +25,10 @@ SMALL = [
     "0",
     "--threads",
     "1",
+    "--crc-kb",
+    "0",
+    "--stream-seconds",
+    "0",
 ]
 
 
@@ -41,7 +45,8 @@ def test_json_holds_the_kernels_and_their_checks(capsys):
     assert res.pop("reasons") == {}
     kern = res["kernels"]
     assert kern["threads"] == [1] and kern["max_threads"] >= 1 and kern["numba"]
-    assert set(kern["warm_up"]["groups_s"]) == {"paper", "ik", "tracker", "twin"}
+    assert set(kern["warm_up"]["groups_s"]) == {"paper", "ik", "tracker", "twin", "crc"}
+    assert "crc" not in res and "tracker_stream" not in res  # 0 skips them
     paper = kern["paper_grid"]
     assert paper["threads"]["1"]["ratio"] == pytest.approx(
         res["engine_s"] / paper["threads"]["1"]["s"]
@@ -91,3 +96,45 @@ def test_bench_times_a_monte_carlo_study_in_its_own_process(capsys):
     s = out["study"]
     assert s["trials"] >= 1000 and s["workers"] == 1
     assert s["elapsed_s"] > 0 and s["trials_per_s"] > 0 and s["peak_rss_mb"] > 50
+
+
+def small_link(crc_kb: str, seconds: str) -> list[str]:
+    """SMALL with the CRC and tracker-stream entries on, at the given sizes."""
+    return [*SMALL[:-4], "--crc-kb", crc_kb, "--stream-seconds", seconds]
+
+
+def test_crc_and_tracker_stream_entries_in_json_and_text(capsys):
+    code, out, err = run_cli(["bench", "--json", *small_link("16", "1")], capsys)
+    assert code == 0, err
+    res = json.loads(out)
+    crc = res["crc"]
+    assert crc["bytes"] == 16 * 1024 and crc["equal"] is True
+    assert crc["python_mb_s"] > 0 and crc["compiled_mb_s"] > 0
+    assert crc["ratio"] == pytest.approx(crc["compiled_mb_s"] / crc["python_mb_s"])
+    link = res["tracker_stream"]
+    assert link["tool_planned"] == 200 and link["images_sent"] == 30 and link["crc"] == "compiled"
+    assert link["tool_received"] == link["tool_sent"] == 200 and link["in_order"]
+    assert 0 < link["median_gap_ms"] <= link["longest_gap_ms"]
+    assert link["stopped"] is None and link["stream_mb_s"] > 0
+    assert "CRC-64 on 16 KiB" in err and "tracker link" in err
+    code, out, _ = run_cli(["bench", *small_link("16", "1")], capsys)
+    assert code == 0
+    assert "  CRC-64 on 16 KiB: compiled " in out and "MB/s, pure Python " in out
+    assert "same value: yes" in out
+    line = next(ln for ln in out.splitlines() if "tracker link" in ln)
+    assert "640x480 8-bit IMAGE at 30 fps + tool at 200 Hz" in line and "compiled CRC" in line
+    assert "200 of 200 tool frames, longest gap " in line and "stopped" not in line
+
+
+def test_no_compiled_times_the_pure_crc_alone(capsys):
+    code, out, _ = run_cli(["bench", "--no-compiled", *small_link("8", "0")], capsys)
+    assert code == 0 and "CRC-64 on 8 KiB: compiled left out, pure Python" in out
+    assert "tracker link" not in out
+
+
+@pytest.mark.parametrize(
+    ("option", "value"), [("--crc-kb", "65537"), ("--stream-seconds", "61")]
+)
+def test_crc_and_stream_sizes_are_capped(option, value, capsys):
+    assert main(["bench", option, value]) == 2
+    assert f"{option} {value}:" in capsys.readouterr().err

@@ -191,7 +191,8 @@ def test_bench_json(capsys):
     code, out, _ = run_cli(["bench", "--json", "--baseline-trials", "20", "--repeat", "1",
                             "--twin-repetitions", "1", "--twin-baseline-trials", "3",
                             "--lab-repetitions", "1", "--calibration-samples", "2000",
-                            "--wire-iterations", "20"], capsys)
+                            "--wire-iterations", "20", "--crc-kb", "0", "--stream-seconds", "0"],
+                           capsys)
     res = json.loads(out)
     assert code == 0
     twin = res.pop("twin")

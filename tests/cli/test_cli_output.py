@@ -249,7 +249,8 @@ def test_bench_json_has_no_nan(monkeypatch, capsys):
     monkeypatch.setattr(bench, "bench_engine", engine)
     code, out, _ = run_cli(["bench", "--json", "--twin-baseline-trials", "0",
                             "--lab-repetitions", "0", "--calibration-samples", "0",
-                            "--wire-iterations", "0"], capsys)
+                            "--wire-iterations", "0", "--crc-kb", "16", "--stream-seconds", "0"],
+                           capsys)
     res = strict_json(out)
     assert code == 0 and res["speedup"] is None and "speedup" in res["reasons"]
 

@@ -263,7 +263,11 @@ def test_max_clients():
     with IgtlServer(max_clients=1) as server:
         first = connect("127.0.0.1", server.port)
         assert server.wait_for_clients(1, 2.0)
-        second = connect("127.0.0.1", server.port)  # accepted by the kernel, then closed
+        second = connect("127.0.0.1", server.port)  # accepted, told why, then closed
+        told = second.read_message(2.0)
+        assert told is not None and isinstance(told.content, Status)
+        assert (told.content.code, told.content.error_name) == (11, "SERVER_FULL")
+        assert second.read_message(2.0) is not None  # the same as a STRING
         with pytest.raises(ConnectionClosed):
             second.read_message(2.0)
         assert len(server.clients) == 1

@@ -11,8 +11,8 @@ values that were sent.
   arm: CURRENT_POSITION and CURRENT_JOINTS pass the CRC check, equal what our codec decodes of the
   same cycle, and each pose is the controller's FK of the joints streamed with it.
 * The peer as the robot (``receive``, with one CURRENT_POSITION sent first) for ``IgtlRobot``:
-  the GET_STATUS, the TGT_1 TRANSFORM with the commanded matrix and the CMD_2 STOP that follows
-  the missing ACK, all passing the library's CRC check.
+  the SESSION CLAIM of connecting, the GET_STATUS, the TGT_1 TRANSFORM with the commanded matrix
+  and the CMD_2 STOP that follows the missing ACK, all passing the library's CRC check.
 
 Without the library these tests skip, saying why; with ``TRACKLOOP_REQUIRE_IGTL_CPP=1`` they fail
 (the build fixture is test_igtl_cpp.py's). Every server listens on 127.0.0.1, port 0; every
@@ -310,7 +310,7 @@ def test_the_library_reads_the_robot_clients_target_and_stop_crc_checked(peer: P
     greet = make_twin().pose()  # the CURRENT_POSITION the stand-in sends on connecting
     target = tf.compose(greet, tf.pose_from_rotvec(np.radians([-2.0, 1.0, 4.0]), [3.5, 1.25, -7]))
     proc = subprocess.Popen(
-        [str(peer), "receive", "127.0.0.1", "0", "3", "5000", CURRENT_POSITION, *f32(greet[:3])],
+        [str(peer), "receive", "127.0.0.1", "0", "4", "5000", CURRENT_POSITION, *f32(greet[:3])],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -336,9 +336,12 @@ def test_the_library_reads_the_robot_clients_target_and_stop_crc_checked(peer: P
             proc.kill()
             proc.wait(timeout=5)
     assert proc.returncode == 0, err
-    query, tgt, stop = (json.loads(line) for line in out.splitlines())
-    for d in (query, tgt, stop):
+    claim, query, tgt, stop = (json.loads(line) for line in out.splitlines())
+    for d in (claim, query, tgt, stop):
         assert d["crc_ok"] and d["version"] == 1
+    # the claim of connecting; unanswered (no session ownership there), the client goes on
+    assert (claim["type"], claim["device"]) == ("STRING", "SESSION")
+    assert claim["string"] == {"encoding": 3, "text": "CLAIM"}
     assert (query["type"], query["device"], query["body_size"]) == ("GET_STATUS", CURRENT_STATUS, 0)
     assert (tgt["type"], tgt["device"], tgt["body_size"]) == ("TRANSFORM", "TGT_1", 48)
     assert np.array_equal(as_f32(tgt["matrix"]), target.astype(np.float32))

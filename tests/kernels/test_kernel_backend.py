@@ -66,5 +66,5 @@ def test_thread_count_is_set_inside_the_block_and_restored():
 
 def test_warm_up_reports_each_kernel_group():
     times = kernels.warm_up()
-    assert set(times) == {"paper", "ik", "tracker", "twin"}
+    assert set(times) == {"paper", "ik", "tracker", "twin", "crc"}
     assert all(t >= 0.0 for t in times.values())

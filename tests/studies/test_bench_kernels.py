@@ -76,3 +76,12 @@ def test_twin_entry_runs_the_oracle_and_the_compiled_loop_on_the_same_trials():
 
 def test_default_twin_entry_is_study_sized():
     assert 308 * bench.TWIN_REPETITIONS >= 100_000
+
+
+def test_bench_crc_times_both_on_the_same_bytes_and_checks_they_agree():
+    out = bench.bench_crc(kib=4, repeat=2, seed=1)
+    assert out["bytes"] == 4096 and out["equal"] is True
+    assert len(out["python_runs_s"]) == 2 and len(out["compiled_runs_s"]) == 2
+    assert out["compiled_passes"] >= 1 and out["python_mb_s"] > 0 and out["compiled_mb_s"] > 0
+    alone = bench.bench_crc(kib=1, repeat=1, compiled=False)
+    assert alone["compiled_mb_s"] is None and alone["equal"] is None and alone["ratio"] is None

@@ -17,6 +17,9 @@ from trackloop.studies.config import ENGINE_TRIALS_PER_S, MAX_REPETITIONS, about
 
 MAX_CALIBRATION_SAMPLES = CalibrationOptions().max_samples
 MAX_WIRE_ITERATIONS = 10_000
+MAX_CRC_KIB = 65_536
+PYTHON_CRC_MB_S = 7
+MAX_STREAM_SECONDS = 60
 MAX_STUDY_TRIALS = 10_000_000
 
 #: Documented caps (docs/study-config.md) and the rough speeds (one core) of their estimates.
@@ -46,7 +49,9 @@ def register(sub: Any) -> None:
         "the per-trial loop, the batched twin against a per-trial Pinocchio twin loop, and the "
         "lab preset; the compiled kernels (numba) side by side with the numpy oracle on the "
         "paper grid and the twin, at each thread count, with their compile time and a "
-        "trial-by-trial check of their results. Progress goes to stderr, results to stdout.",
+        "trial-by-trial check of their results; the CRC-64 of OpenIGTLink bodies, compiled and "
+        "pure Python, and the tracker link on a PLUS-like stream of an ultrasound image beside "
+        "the tool. Progress goes to stderr, results to stdout.",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object (default: a summary)")
     p.add_argument(
@@ -62,7 +67,8 @@ def register(sub: Any) -> None:
         type=_args.count,
         default=3,
         metavar="N",
-        help=f"engine runs, 1 to {MAX_REPEAT}; the median is reported (default 3)",
+        help=f"engine runs (and CRC runs), 1 to {MAX_REPEAT}; the median is reported "
+        "(default 3)",
     )
     p.add_argument(
         "--seed", type=_args.count, default=0, metavar="N", help="seed of the samples (default 0)"
@@ -120,6 +126,23 @@ def register(sub: Any) -> None:
         metavar="N",
         help="measure + command iterations over loopback against an in-process virtual lab, "
         f"at most {MAX_WIRE_ITERATIONS:,} (default 200; 0 skips)",
+    )
+    p.add_argument(
+        "--crc-kb",
+        type=_args.count,
+        default=2048,
+        metavar="N",
+        help="time the CRC-64 of OpenIGTLink bodies, compiled and pure Python, on N KiB of "
+        f"random bytes, at most {MAX_CRC_KIB:,} (default 2048; 0 skips)",
+    )
+    p.add_argument(
+        "--stream-seconds",
+        type=_args.count,
+        default=3,
+        metavar="S",
+        help="run the tracker link for S seconds on a PLUS-like stream from a process of its "
+        "own: a 640x480 8-bit IMAGE at 30 fps beside the tool's TRANSFORM at 200 Hz on one "
+        f"connection, at most {MAX_STREAM_SECONDS} (default 3; 0 skips)",
     )
     p.add_argument(
         "--study-trials",
@@ -200,6 +223,20 @@ def check_args(args: argparse.Namespace) -> None:
         MAX_WIRE_ITERATIONS,
         f"{n:,} loopback iterations ({about(n * 0.01)} at ~10 ms each)",
     )
+    n = args.crc_kb
+    _args.check_cap(
+        "--crc-kb",
+        n,
+        MAX_CRC_KIB,
+        f"{n:,} KiB through the pure-Python CRC {args.repeat} times "
+        f"({about(args.repeat * n * 1024 / (PYTHON_CRC_MB_S * 1e6))} at ~{PYTHON_CRC_MB_S} MB/s)",
+    )
+    _args.check_cap(
+        "--stream-seconds",
+        args.stream_seconds,
+        MAX_STREAM_SECONDS,
+        f"a {args.stream_seconds} s stream",
+    )
     n = args.study_trials
     _args.check_cap(
         "--study-trials",
@@ -270,6 +307,18 @@ def run(args: argparse.Namespace) -> int:
     if args.wire_iterations > 0:
         note(f"wire, {args.wire_iterations} iterations over loopback")
         wire = bench_wire(args.wire_iterations)
+    crc = None
+    if args.crc_kb > 0:
+        from trackloop.studies.bench import bench_crc
+
+        note(f"CRC-64 on {args.crc_kb:,} KiB")
+        crc = bench_crc(args.crc_kb, args.repeat, args.seed, compiled)
+    stream = None
+    if args.stream_seconds > 0:
+        from trackloop.studies.bench import bench_tracker_stream
+
+        note(f"tracker link on an IMAGE + TRANSFORM stream, {args.stream_seconds} s")
+        stream = bench_tracker_stream(float(args.stream_seconds), compiled=compiled)
     if args.json:
         keys = ("trials", "engine_s", "baseline_trials", "baseline_s", "speedup")
         out: dict[str, Any] = {k: res[k] for k in keys}
@@ -281,6 +330,10 @@ def run(args: argparse.Namespace) -> int:
             out["calibration"] = cal
         if wire is not None:
             out["wire"] = wire
+        if crc is not None:
+            out["crc"] = crc
+        if stream is not None:
+            out["tracker_stream"] = stream
         if study is not None:
             out["study"] = study
         if kern is not None:
@@ -352,6 +405,35 @@ def run(args: argparse.Namespace) -> int:
             f"tracker at {wire['tracker_rate_hz']:g} Hz); supervisor "
             f"{wire['supervisor_median_ms']:.2f} ms median, p99 "
             f"{wire['supervisor_p99_ms']:.2f} ms"
+        )
+    if crc is not None:
+        compiled_part = (
+            f"compiled {crc['compiled_mb_s']:,.0f} MB/s, "
+            if crc["compiled_mb_s"] is not None
+            else "compiled left out, "
+        )
+        same = (
+            f" ({_args.num(crc['ratio'], '.0f')}x), same value: "
+            f"{'yes' if crc['equal'] else 'NO'}"
+            if crc["equal"] is not None
+            else ""
+        )
+        print(
+            f"  CRC-64 on {crc['bytes'] // 1024:,} KiB: {compiled_part}pure Python "
+            f"{crc['python_mb_s']:.1f} MB/s{same}"
+        )
+    if stream is not None:
+        print(
+            f"  tracker link, {stream['image_cols']}x{stream['image_rows']} 8-bit IMAGE at "
+            f"{stream['image_fps']:g} fps "
+            f"+ tool at {stream['tool_hz']:g} Hz ({stream['stream_mb_s']:.1f} MB/s, "
+            f"{stream['seconds']:g} s, {stream['crc']} CRC): {stream['tool_received']:,} of "
+            f"{stream['tool_sent']:,} tool frames"
+            f"{'' if stream['in_order'] else ' (NOT in order)'}, longest gap "
+            f"{stream['longest_gap_ms']:.1f} ms (median {stream['median_gap_ms']:.1f}, p99 "
+            f"{stream['p99_gap_ms']:.1f}; {stream['longest_own_gap_ms']:.1f} without the waits "
+            f"for a core), reader CPU {stream['reader_cpu_percent']:.0f} %"
+            + (f"; stopped: {stream['stopped']}" if stream["stopped"] else "")
         )
     if study is not None:
         print(

@@ -32,6 +32,14 @@ NUL-terminated message (30 bytes when the message is absent); STRING is encoding
 3 US-ASCII, 106 UTF-8), length uint16 and the bytes; the queries ``GET_*`` and ``STP_*`` have no
 content. Other types are kept as :class:`Raw` bytes (their CRC still checked), not refused.
 
+CRC: :func:`crc64` is the definition, in pure Python (one table look-up per byte, a few MB/s);
+the codec computes it through :func:`body_crc`, which uses the compiled twin
+:func:`trackloop.kernels.crc.crc64_compiled` (over 1 GB/s; chosen as every kernel is, by
+:func:`trackloop.kernels.resolve`: ``TRACKLOOP_KERNELS=numpy`` picks the pure one). A reader
+that does not need a message's content can check its CRC on the bytes as they arrive and keep
+nothing (:func:`skipped_message`; :class:`trackloop.hardware.transport.IgtlStream` does so for
+the types it is not told to decode).
+
 What :func:`decode` refuses
 ---------------------------
 A header version other than 1 or 2; a type or device name that is not NUL-padded printable ASCII;
@@ -61,10 +69,11 @@ trackloop.hardware.igtl.IgtlError: TRANSFORM 'Stylus': body CRC-64 ... does not 
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Final
@@ -72,6 +81,7 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
+from trackloop import kernels
 from trackloop.errors import InputError, TrackloopError
 
 __all__ = [
@@ -87,9 +97,11 @@ __all__ = [
     "Message",
     "Raw",
     "Request",
+    "Skipped",
     "Status",
     "Text",
     "Transform",
+    "body_crc",
     "crc64",
     "decode",
     "decode_body",
@@ -101,6 +113,7 @@ __all__ = [
     "encode_string",
     "encode_transform",
     "fixed_to_timestamp",
+    "skipped_message",
     "timestamp_to_fixed",
 ]
 
@@ -241,6 +254,43 @@ def crc64(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     for b in bytes(data):
         crc = table[(crc >> 56) ^ b] ^ ((crc << 8) & _MASK64)
     return crc
+
+
+@functools.cache
+def _compiled_crc64() -> Callable[[bytes | bytearray | memoryview, int], int]:
+    """The compiled CRC, imported on first use (numba loads then, not with the codec)."""
+    from trackloop.kernels.crc import crc64_compiled
+
+    return crc64_compiled
+
+
+def body_crc(
+    data: bytes | bytearray | memoryview, crc: int = 0, backend: str | None = None
+) -> int:
+    """CRC-64/ECMA-182 of ``data``, as :func:`crc64`, by the chosen implementation.
+
+    Parameters
+    ----------
+    data : bytes-like
+        Contiguous bytes (not copied by the compiled one).
+    crc : int
+        The CRC of the bytes before ``data``, to continue a running CRC; 0 to start.
+    backend : {"numpy", "compiled"}, optional
+        ``"compiled"``: :func:`trackloop.kernels.crc.crc64_compiled` (numba, loaded on the
+        first call: about 0.3 s for numba's import, and its disk cache); ``"numpy"``: the pure
+        :func:`crc64`; ``None``: :func:`trackloop.kernels.resolve`'s default.
+
+    Returns
+    -------
+    int
+        The 64-bit CRC, the same whichever computes it.
+
+    >>> hex(body_crc(b"123456789")) == hex(crc64(b"123456789"))
+    True
+    """
+    if kernels.resolve(backend) == "numpy":
+        return crc64(data, crc)
+    return _compiled_crc64()(data, crc)
 
 
 # --------------------------------------------------------------------------------------------
@@ -425,7 +475,22 @@ class Raw:
     payload: bytes
 
 
-Content = Transform | Status | Text | Request | Raw
+@dataclass(frozen=True)
+class Skipped:
+    """Content of a message whose body was read and CRC-checked but not decoded or kept (see
+    :func:`skipped_message`).
+
+    Attributes
+    ----------
+    size : int
+        Body size, bytes (the whole body: a version 2 extended header and metadata included,
+        neither of them looked at).
+    """
+
+    size: int
+
+
+Content = Transform | Status | Text | Request | Raw | Skipped
 
 
 @dataclass(frozen=True)
@@ -818,14 +883,7 @@ def decode_body(header: Header, body: bytes | bytearray | memoryview) -> Message
             header,
             f"body of {len(raw)} bytes, the header says {header.body_size}",
         )
-    crc = crc64(raw)
-    if crc != header.crc:
-        raise _err(
-            "crc",
-            header,
-            f"body CRC-64 0x{crc:016x} does not match the header's 0x{header.crc:016x} "
-            f"(corrupted or truncated body)",
-        )
+    _check_crc(header, body_crc(raw))
     if header.version == 2:
         content, metadata, message_id = _split_v2(header, raw)
     else:
@@ -861,6 +919,50 @@ def decode_body(header: Header, body: bytes | bytearray | memoryview) -> Message
         message_id=message_id,
         device=device,
     )
+
+
+def _check_crc(header: Header, crc: int) -> None:
+    if crc != header.crc:
+        raise _err(
+            "crc",
+            header,
+            f"body CRC-64 0x{crc:016x} does not match the header's 0x{header.crc:016x} "
+            f"(corrupted or truncated body)",
+        )
+
+
+def skipped_message(header: Header, crc: int) -> Message:
+    """The :class:`Message` of a body that was read but not kept, once its CRC is known.
+
+    For a reader that has no use for a message's content (an ultrasound IMAGE beside the poses
+    it reads): it computes the CRC of the body piece by piece as the bytes arrive
+    (:func:`body_crc` with the running value) and drops them, and this checks the result. The
+    message has :class:`Skipped` content, no metadata, message id 0 and the header's device
+    name (a version 2 name over 20 characters is not looked up in the metadata).
+
+    Parameters
+    ----------
+    header : Header
+        From :func:`decode_header`.
+    crc : int
+        CRC-64 of the ``header.body_size`` bytes that followed it.
+
+    Returns
+    -------
+    Message
+
+    Raises
+    ------
+    IgtlError
+        ``crc`` if ``crc`` is not the header's, as :func:`decode_body` says it.
+
+    >>> wire = encode_message("IMAGE", "Probe", bytes(1000), timestamp=1.0)
+    >>> h = decode_header(wire[:HEADER_SIZE])
+    >>> skipped_message(h, body_crc(wire[HEADER_SIZE:])).content
+    Skipped(size=1000)
+    """
+    _check_crc(header, crc)
+    return Message(header=header, content=Skipped(header.body_size), device=header.device)
 
 
 def decode(
@@ -1019,7 +1121,7 @@ def encode_message(
             )
         )
     header = _HEADER.pack(
-        version, type_raw, name_raw, timestamp_to_fixed(timestamp), len(body), crc64(body)
+        version, type_raw, name_raw, timestamp_to_fixed(timestamp), len(body), body_crc(body)
     )
     return header + body
 

@@ -16,7 +16,14 @@ more, and optionally ``STRING CURRENT_JOINTS`` (radians). A move is::
 An error status instead of OK ends the move: code 4 (``not found``: the pose is out of reach,
 refused before moving) raises :class:`~trackloop.errors.Unreachable`; every other code, a missing
 ACK or final status, a stale pose stream and a dropped link raise
-:class:`~trackloop.errors.RobotError`. When it gives up on a move, :meth:`IgtlRobot.move` sends
+:class:`~trackloop.errors.RobotError` (code 5 ``ACCESS_DENIED``: another client controls the
+robot).
+
+One client controls the robot at a time. :class:`IgtlRobot` claims it on connecting
+(``STRING SESSION CLAIM``, answered by ``STATUS SESSION``; ``claim=False`` connects as a
+watcher), keeps the claim with a ``GET_STATUS`` heartbeat every ``heartbeat_s`` from a daemon
+thread, between moves too (the robot ends the claim of a client silent for 2 s), and releases it
+in :meth:`IgtlRobot.close`. When it gives up on a move, :meth:`IgtlRobot.move` sends
 ``STRING CMD_<id> STOP`` (without waiting for its answer) so that the robot does not go on moving
 unsupervised.
 
@@ -64,11 +71,13 @@ from trackloop.hardware.igtl import (
     encode_string,
     encode_transform,
 )
-from trackloop.hardware.transport import IgtlStream, connect, report_event
+from trackloop.hardware.transport import SERVER_FULL, IgtlStream, connect, report_event
 from trackloop.validate import is_number, is_whole
 
 __all__ = [
+    "ACCESS_DENIED",
     "ACK_PREFIX",
+    "CLAIM",
     "COMMAND_PREFIX",
     "CURRENT_JOINTS",
     "CURRENT_POSITION",
@@ -76,6 +85,9 @@ __all__ = [
     "DEFAULT_ROBOT_PORT",
     "MAX_ID",
     "MOVE_PREFIX",
+    "RELEASE",
+    "SESSION",
+    "STATUS_ACCESS_DENIED",
     "STATUS_NOT_FOUND",
     "STATUS_OK",
     "TARGET_PREFIX",
@@ -103,13 +115,25 @@ MOVE_PREFIX: Final[str] = "MOVE_"
 COMMAND_PREFIX: Final[str] = "CMD_"
 #: Largest id: ``MOVE_`` plus 15 digits fills the 20-byte device name.
 MAX_ID: Final[int] = 10**15 - 1
+#: Device name of session ownership: ``STRING SESSION CLAIM`` / ``RELEASE``, answered by
+#: ``STATUS SESSION`` (docs/robot-protocol.md, "Session ownership").
+SESSION: Final[str] = "SESSION"
+CLAIM: Final[str] = "CLAIM"
+RELEASE: Final[str] = "RELEASE"
 #: STATUS codes with a meaning of their own in the protocol.
 STATUS_OK: Final[int] = 1
 STATUS_NOT_FOUND: Final[int] = 4  # the target is out of reach: refused before moving
+STATUS_ACCESS_DENIED: Final[int] = 5  # another client controls the robot: refused, not moved
+#: Error name of :data:`STATUS_ACCESS_DENIED`.
+ACCESS_DENIED: Final[str] = "ACCESS_DENIED"
 
 #: Time :meth:`IgtlRobot.move` spends sending the STOP when it gives up, seconds.
 _STOP_SEND_S = 0.1
+#: Longest :meth:`IgtlRobot.close` waits for the answer to its ``SESSION RELEASE``, seconds.
+_RELEASE_WAIT_S = 0.25
+_STATUS_TIME_OUT = 7  # STATUS SESSION code 7: the claim ended because this client fell silent
 _ID = re.compile(r"[1-9][0-9]{0,14}")
+_CONTROLLER = re.compile(r"controlled by ([^\s;,()]+)")
 
 #: ``on_event(what, message)``: ``what`` is a short key (``connected``, ``sent``, ``ack``,
 #: ``settled``, ``refused``, ``failed``, ``stop_sent``, ``stopped``, ``closed``).
@@ -167,6 +191,12 @@ def parse_joints(text: str) -> Array:
     return q
 
 
+def _controller(status: Status) -> str:
+    """The client a refusal names as in control (``host:port``), or its whole message."""
+    m = _CONTROLLER.search(status.message)
+    return m.group(1) if m else (status.message or "unnamed")
+
+
 def describe_status(status: Status) -> str:
     """``manual mode (code 14) MANUAL_MODE: the controller is in T1`` for a person."""
     text = f"{STATUS_CODES.get(status.code, '?')} (code {status.code})"
@@ -212,8 +242,9 @@ class RobotLinkConfig:
         Freshness: :meth:`IgtlRobot.pose` refuses a ``CURRENT_POSITION`` older than this, and a
         move fails when the stream is silent for longer.
     heartbeat_s : float
-        Period of the ``GET_STATUS`` heartbeat during a move (the robot may stop a move whose
-        client has been silent for 2 s); at most 1 s.
+        Period of the ``GET_STATUS`` heartbeat during a move and, while the link holds the
+        claim, between moves (the robot stops a move, and ends the claim, of a client silent
+        for 2 s); at most 1 s.
 
     Raises
     ------
@@ -299,6 +330,13 @@ class IgtlRobot:
     on_event : callable (what, message) -> None, optional
         Told of what happens on the link (for a session log), from the thread that called the
         method; what it raises is logged, not propagated.
+    claim : bool
+        Claim control of the robot on connecting (``SESSION CLAIM``) and keep it with a
+        background heartbeat until :meth:`close` (default). False: a watcher, which reads the
+        stream and may ``stop()`` the robot; its targets are refused (code 5) while another
+        client controls the robot, and the first that starts a move on an uncontrolled robot
+        claims it (docs/robot-protocol.md). A robot end that does not answer the claim within
+        ``ack_timeout_s`` (a protocol without ownership) is used unclaimed, with a warning.
 
     Attributes
     ----------
@@ -312,11 +350,16 @@ class IgtlRobot:
     Raises
     ------
     RobotError
-        No connection, or no ``CURRENT_POSITION`` within ``connect_timeout_s``.
+        No connection, no ``CURRENT_POSITION`` within ``connect_timeout_s``, a server that is
+        full, or (with ``claim``) a robot controlled by another client.
     """
 
     def __init__(
-        self, config: RobotLinkConfig | None = None, on_event: EventCallback | None = None
+        self,
+        config: RobotLinkConfig | None = None,
+        on_event: EventCallback | None = None,
+        *,
+        claim: bool = True,
     ) -> None:
         self.config = config if config is not None else RobotLinkConfig()
         if not isinstance(self.config, RobotLinkConfig):
@@ -338,6 +381,11 @@ class IgtlRobot:
         self._joints_error: str | None = None
         self._status: Status | None = None
         self._status_count = 0
+        self._session: Status | None = None  # the latest STATUS SESSION
+        self._session_count = 0
+        self._claimed = False
+        self._beat_stop = threading.Event()
+        self._beat: threading.Thread | None = None
         self._link_error: str | None = None
         self._closed = False
         cfg = self.config
@@ -365,14 +413,101 @@ class IgtlRobot:
                 f"(connect_timeout_s); is it a trackloop robot server (docs/robot-protocol.md)?"
             )
             raise RobotError(f"{self._name}: {why}")
-        self._emit("connected", f"{self._name}: {CURRENT_POSITION} streaming")
+        control = self._claim() if claim else "watching (not claimed)"
+        self._emit("connected", f"{self._name}: {CURRENT_POSITION} streaming; {control}")
 
     @classmethod
     def from_config(
-        cls, config: RobotLinkConfig, on_event: EventCallback | None = None
+        cls, config: RobotLinkConfig, on_event: EventCallback | None = None, *, claim: bool = True
     ) -> IgtlRobot:
-        """``IgtlRobot(config, on_event)``: connect with these settings."""
-        return cls(config, on_event=on_event)
+        """``IgtlRobot(config, on_event, claim=claim)``: connect with these settings."""
+        return cls(config, on_event=on_event, claim=claim)
+
+    # ---------------------------------------------------------------- session ownership
+
+    def _ask_session(self, word: str, wait_s: float) -> Status | None:
+        """Send ``SESSION <word>``; its ``STATUS SESSION`` answer, or None within ``wait_s``."""
+        with self._cond:
+            before = self._session_count
+        t0 = time.monotonic()
+        self._send(encode_string(SESSION, word, time.time()), f"{SESSION} {word}", wait_s)
+        with self._cond:
+            if not self._wait_for(lambda: self._session_count > before, t0 + wait_s):
+                return None
+            return self._session
+
+    def _claim(self) -> str:
+        """Claim control on connecting; what to say of it. Closes the link and raises
+        :class:`RobotError` when another client controls the robot."""
+        cfg = self.config
+        try:
+            answer = self._ask_session(CLAIM, cfg.ack_timeout_s)
+            if answer is None:
+                self._check_link("claiming control")
+        except RobotError:
+            self.close()
+            raise
+        if answer is None:
+            log.warning(
+                "%s: no STATUS %s within %g s of %s %s (ack_timeout_s): a robot end without "
+                "session ownership; used unclaimed, other clients may move it too",
+                self._name,
+                SESSION,
+                cfg.ack_timeout_s,
+                SESSION,
+                CLAIM,
+            )
+            return "not claimed (the robot end does not answer SESSION CLAIM)"
+        if answer.code == STATUS_ACCESS_DENIED:
+            self.close()
+            raise RobotError(
+                f"{self._name}: the robot is controlled by another client "
+                f"({_controller(answer)}); stop that client or let it release the robot first "
+                f"(claim=False connects to watch)"
+            )
+        if not answer.ok:
+            self.close()
+            raise RobotError(f"{self._name}: {SESSION} {CLAIM} refused: {describe_status(answer)}")
+        self._claimed = True
+        self._beat = threading.Thread(
+            target=self._beat_loop, name=f"igtl-robot-beat-{cfg.port}", daemon=True
+        )
+        self._beat.start()
+        return "controlling the robot (SESSION CLAIM OK)"
+
+    def _beat_loop(self) -> None:
+        """``GET_STATUS`` every ``heartbeat_s`` from the claim until :meth:`close` (the robot
+        ends the claim of a silent client; after a claim lost all the same, the next target
+        may claim the robot again); each send bounded, a failure left to the reader to see."""
+        period = self.config.heartbeat_s
+        while not self._beat_stop.wait(period):
+            if self._closed or self._link_error is not None:
+                return
+            try:
+                self._stream.send(
+                    encode_request("GET_STATUS", CURRENT_STATUS, time.time()), _STOP_SEND_S
+                )
+            except IgtlError as exc:
+                log.debug("%s: heartbeat not sent: %s", self._name, exc)
+
+    def _release(self) -> None:
+        """``SESSION RELEASE``, waiting at most :data:`_RELEASE_WAIT_S` for its answer (best
+        effort: the robot also ends the claim when the link closes)."""
+        self._claimed = False
+        wait_s = min(self.config.ack_timeout_s, _RELEASE_WAIT_S)
+        try:
+            answer = self._ask_session(RELEASE, wait_s)
+        except RobotError as exc:
+            log.info("%s: %s %s not sent: %s", self._name, SESSION, RELEASE, exc)
+            return
+        if answer is None or not answer.ok:
+            said = "no answer" if answer is None else describe_status(answer)
+            log.info("%s: %s %s: %s", self._name, SESSION, RELEASE, said)
+
+    @property
+    def controlling(self) -> bool:
+        """Whether this link claimed control of the robot and has not been told it lost it."""
+        return self._claimed
 
     # ---------------------------------------------------------------- reading
 
@@ -412,6 +547,14 @@ class IgtlRobot:
             elif dev == CURRENT_STATUS and isinstance(content, Status):
                 self._status = content
                 self._status_count += 1
+            elif dev == SESSION and isinstance(content, Status):
+                self._session = content
+                self._session_count += 1
+                if self._claimed and content.code == _STATUS_TIME_OUT:
+                    self._claimed = False
+                    log.warning("%s: lost control: %s", self._name, describe_status(content))
+            elif isinstance(content, Status) and content.error_name == SERVER_FULL:
+                self._fail(f"the robot server refused the connection: {describe_status(content)}")
             elif dev.startswith(ACK_PREFIX):
                 i = parse_id(dev, ACK_PREFIX)
                 if i is not None and i in self._pending:
@@ -650,9 +793,21 @@ class IgtlRobot:
             raise Unreachable(f"robot refused {tgt} before moving: {describe_status(status)}")
         record["settle_s"] = None
         self._emit("failed", f"{final}: {describe_status(status)}")
+        if status.code == STATUS_ACCESS_DENIED:
+            raise RobotError(
+                f"{self._name}: the robot is controlled by another client "
+                f"({_controller(status)}); {tgt} refused, the arm not moved"
+            )
         raise RobotError(f"{self._name}: {tgt} failed: {describe_status(status)}")
 
     # ---------------------------------------------------------------- other commands
+
+    def stop_now(self, why: str) -> None:
+        """Send ``CMD_<id> STOP`` at once, without waiting for its answer (at most 0.1 s; best
+        effort, never raises): what an operator's Ctrl-C does to a move in flight."""
+        if self._closed or self._link_error is not None:
+            return
+        self._send_stop(why)
 
     def stop(self) -> None:
         """Send ``CMD_<id> STOP`` and wait until the robot reports itself at rest.
@@ -739,16 +894,26 @@ class IgtlRobot:
         return not self._closed and self._link_error is None
 
     def close(self) -> None:
-        """Close the link (idempotent); the reader thread ends within 0.1 s."""
+        """Release control if this link holds it (best effort, at most 0.25 s), then close the
+        link (idempotent); the reader and heartbeat threads end within 0.1 s."""
+        if self._closed:
+            return
+        released = self._claimed and self._link_error is None
+        self._beat_stop.set()
+        if released:
+            self._release()
         with self._cond:
             if self._closed:
                 return
             self._closed = True
             self._cond.notify_all()
         self._stream.close()
-        if self._reader is not threading.current_thread():
-            self._reader.join(1.0)
-        self._emit("closed", f"{self._name}: link closed")
+        for thread in (self._reader, self._beat):
+            if thread is not None and thread is not threading.current_thread():
+                thread.join(1.0)
+        self._emit(
+            "closed", f"{self._name}: link closed" + (", control released" if released else "")
+        )
 
     def __enter__(self) -> IgtlRobot:
         return self

@@ -17,12 +17,20 @@ What it does, as the protocol asks of a robot:
 * ``STRING CMD_<id> STOP`` stops the arm where it is (the move ends with code 2 ``STOPPED``);
   ``GET_STATUS`` is answered with ``STATUS CURRENT_STATUS``;
 * stops a move whose client disconnects or stays silent for ``client_timeout_s``, and tells the
-  next client that connects.
+  next client that connects;
+* lets one client control the arm at a time (session ownership): ``STRING SESSION CLAIM`` /
+  ``RELEASE``, or the first target that starts a move on an uncontrolled robot, claims it; a
+  target or command from any other client is refused with code 5 ``ACCESS_DENIED`` after its
+  ACK (logged, and kept in :attr:`RobotServer.refusals`), except ``STOP``, honoured from
+  anyone. The claim ends when its client releases it, disconnects or stays silent for
+  ``client_timeout_s``, the arm stopped first if it is moving.
 
 Faults for tests (:meth:`RobotServer.inject`): no ACK, no final status, an error status before
 or during the move, the server dying mid-move. Ids, replies and the final status go to the
 client that sent the command; every client gets the stream, in the header version (1 or 2) of
-the last message it sent. Nothing here prints; logs go to logger
+the last message it sent. Everything is sent through the server's per-client queues
+(:class:`~trackloop.hardware.transport.IgtlServer`): a client that stops reading is dropped and
+never holds up the others. Nothing here prints; logs go to logger
 ``trackloop.hardware.robot_server``.
 """
 
@@ -44,7 +52,6 @@ from trackloop.errors import InputError, Unreachable
 from trackloop.geometry import transforms as tf
 from trackloop.hardware.igtl import (
     STATUS_CODES,
-    IgtlError,
     Message,
     Request,
     Text,
@@ -54,25 +61,30 @@ from trackloop.hardware.igtl import (
     encode_transform,
 )
 from trackloop.hardware.robot_link import (
+    ACCESS_DENIED,
     ACK_PREFIX,
+    CLAIM,
     COMMAND_PREFIX,
     CURRENT_JOINTS,
     CURRENT_POSITION,
     CURRENT_STATUS,
     DEFAULT_ROBOT_PORT,
     MOVE_PREFIX,
+    RELEASE,
+    SESSION,
+    STATUS_ACCESS_DENIED,
     STATUS_NOT_FOUND,
     STATUS_OK,
     TARGET_PREFIX,
     format_joints,
     parse_id,
 )
-from trackloop.hardware.transport import IgtlServer, IgtlStream
+from trackloop.hardware.transport import DEFAULT_MAX_CLIENTS, IgtlServer, IgtlStream
 from trackloop.models.kinematics import fk, ik
 from trackloop.models.robot_twin import TwinRobot
 from trackloop.validate import is_number
 
-__all__ = ["FAULT_KINDS", "Fault", "FaultKind", "MoveOutcome", "RobotServer"]
+__all__ = ["FAULT_KINDS", "Fault", "FaultKind", "MoveOutcome", "Refusal", "RobotServer"]
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +100,6 @@ STATUS_HARDWARE: Final[int] = 18
 #: A received target is accepted this far from rigid (float32 on the wire is ~1e-7) and
 #: re-orthonormalised; beyond it the target is refused with code 12.
 TARGET_RIGID_ATOL: Final[float] = 1e-4
-_SEND_TIMEOUT_S = 0.2
 
 FaultKind = Literal["no_ack", "no_status", "error_status", "die_mid_move"]
 FAULT_KINDS: tuple[FaultKind, ...] = get_args(FaultKind)
@@ -138,6 +149,31 @@ class MoveOutcome:
     code: int
     error_name: str
     message: str
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A target or command refused because another client controls the robot.
+
+    Attributes
+    ----------
+    client : str
+        Who sent it, ``host:port`` as the server names the connection.
+    device : str
+        What it sent: ``TGT_<id>``, ``CMD_<id>`` or ``SESSION``.
+    what : str
+        The command word (``MOVE`` for a target, ``CLAIM``, ``RELEASE``, ...).
+    controller : str
+        The client in control then.
+    t_monotonic : float
+        When, :func:`time.monotonic` seconds.
+    """
+
+    client: str
+    device: str
+    what: str
+    controller: str
+    t_monotonic: float
 
 
 @dataclass
@@ -200,8 +236,20 @@ class RobotServer:
         Settle tolerance: a move ends OK only with the controller's pose within these of the
         commanded pose (the twin's controller reaches it to ~1e-7 mm).
     client_timeout_s : float or None
-        Stop a move whose client has sent nothing for this long (the protocol's heartbeat
-        rule); ``None`` never.
+        Stop a move whose client has sent nothing for this long, and end the claim of a
+        controlling client silent for this long (the protocol's heartbeat rule); ``None``
+        never.
+    max_clients : int
+        Clients served at once (the controller and its watchers); further ones are told the
+        server is full and closed.
+
+    Attributes
+    ----------
+    outcomes : collections.deque of MoveOutcome
+        Final statuses of targets sent (or due), newest last; at most 1000 kept.
+    refusals : collections.deque of Refusal
+        Targets and commands refused because another client was in control, newest last; at
+        most 1000 kept (:attr:`refused_count` counts them all).
 
     Raises
     ------
@@ -224,6 +272,7 @@ class RobotServer:
         settle_tol_mm: float = 0.1,
         settle_tol_deg: float = 0.05,
         client_timeout_s: float | None = 2.0,
+        max_clients: int = DEFAULT_MAX_CLIENTS,
     ) -> None:
         if not isinstance(twin, TwinRobot):
             raise InputError(f"twin: expected a TwinRobot, got {type(twin).__name__}")
@@ -238,8 +287,11 @@ class RobotServer:
         self.client_timeout_s = (
             None if client_timeout_s is None else _positive(client_timeout_s, "client_timeout_s")
         )
-        #: Final statuses sent (or due), newest last; at most 1000 kept.
         self.outcomes: deque[MoveOutcome] = deque(maxlen=1000)
+        self.refusals: deque[Refusal] = deque(maxlen=1000)
+        #: Targets and commands refused for access so far.
+        self.refused_count = 0
+        self._owner: IgtlStream | None = None
         self._lock = threading.RLock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -252,7 +304,11 @@ class RobotServer:
         self._greeted: set[IgtlStream] = set()
         self._note = ""  # what the next client to connect is told (a move stopped for its client)
         self._server = IgtlServer(
-            host, port, allow_remote=allow_remote, on_message=self._on_message
+            host,
+            port,
+            allow_remote=allow_remote,
+            on_message=self._on_message,
+            max_clients=max_clients,
         )
         self.host, self.port = self._server.host, self._server.port
         self._thread = threading.Thread(
@@ -271,6 +327,17 @@ class RobotServer:
     def clients(self) -> list[IgtlStream]:
         """The clients connected now."""
         return self._server.clients
+
+    @property
+    def server(self) -> IgtlServer:
+        """The OpenIGTLink server underneath (its clients, the ones it dropped or refused)."""
+        return self._server
+
+    @property
+    def controller(self) -> str | None:
+        """The client in control (``host:port``), or ``None`` when none is."""
+        with self._lock:
+            return None if self._owner is None else self._owner.name
 
     @property
     def moving(self) -> bool:
@@ -321,16 +388,11 @@ class RobotServer:
     # ---------------------------------------------------------------- sending
 
     def _send(self, stream: IgtlStream, build: Any) -> None:
-        """Send ``build(version)`` to ``stream`` in the header version it last used; a client
-        that does not take it is dropped."""
+        """Queue ``build(version)`` for ``stream`` in the header version it last used (after
+        what is queued for it already; a client whose queue overflows is dropped)."""
         if stream.closed:  # gone between the list of clients and now
             return
-        version = 2 if stream.remote_version == 2 else 1
-        try:
-            stream.send(build(version), _SEND_TIMEOUT_S)
-        except IgtlError as exc:
-            log.info("robot server: dropping client %s: %s", stream.name, exc)
-            stream.close()
+        self._server.send(stream, build(2 if stream.remote_version == 2 else 1))
 
     def _status(
         self,
@@ -367,16 +429,30 @@ class RobotServer:
         T = np.asarray(fk(self.twin.nominal, q), dtype=np.float64)
         t = time.time()
         joints = format_joints(q)
-        for client in self._server.clients:  # joints first: with the pose, they are in
-            if self.stream_joints:
-                self._send(client, lambda v: encode_string(CURRENT_JOINTS, joints, t, version=v))
-            self._send(client, lambda v: encode_transform(CURRENT_POSITION, T, t, version=v))
+        wire: dict[int, bytes] = {}
+
+        def build(v: int) -> bytes:  # joints first: with the pose, they are in
+            if v not in wire:
+                pose = encode_transform(CURRENT_POSITION, T, t, version=v)
+                if self.stream_joints:
+                    pose = encode_string(CURRENT_JOINTS, joints, t, version=v) + pose
+                wire[v] = pose
+            return wire[v]
+
+        for client in self._server.clients:
+            self._send(client, build)
 
     def _current_status(self, stream: IgtlStream) -> None:
         m = self._motion
+        owner = "" if self._owner is None else f"; controlled by {self._owner.name}"
         if m is not None:
             self._status(
-                stream, CURRENT_STATUS, STATUS_BUSY, "MOVING", f"moving to TGT_{m.id}", subcode=m.id
+                stream,
+                CURRENT_STATUS,
+                STATUS_BUSY,
+                "MOVING",
+                f"moving to TGT_{m.id}{owner}",
+                subcode=m.id,
             )
             return
         last = self.outcomes[-1] if self.outcomes else None
@@ -385,6 +461,7 @@ class RobotServer:
             text += f"; last move {last.id}: {last.error_name or STATUS_CODES[last.code]}"
         if self._note:
             text += f"; {self._note}"
+        text += owner
         self._status(
             stream, CURRENT_STATUS, STATUS_OK, "IDLE", text, subcode=0 if last is None else last.id
         )
@@ -443,12 +520,16 @@ class RobotServer:
                 now = time.monotonic()
                 die = self._advance(now)
                 if not die:
+                    self._check_owner(now)
                     self._greet()
                     if now >= next_frame:
                         if self._streaming:
                             self._stream_state(now)
                         next_frame = max(next_frame + period, now + 0.2 * period)
                     wake = next_frame
+                    if self._owner is not None and self.client_timeout_s is not None:
+                        heard = self._last_rx.get(self._owner, now)
+                        wake = min(wake, heard + self.client_timeout_s + 1e-3)
                     m = self._motion
                     if m is not None:
                         end = m.t_start + m.duration_s
@@ -504,6 +585,97 @@ class RobotServer:
             self._current_status(client)
             self._note = ""
 
+    # ---------------------------------------------------------------- session ownership
+
+    def _claim(self, stream: IgtlStream, how: str) -> None:
+        """``stream`` controls the robot from now on (holding the lock)."""
+        self._owner = stream
+        self._last_rx[stream] = time.monotonic()
+        log.info("robot server: %s controls the robot (%s)", stream.name, how)
+
+    def _release(self, why: str) -> None:
+        """End the claim, stopping the arm first if it is moving (holding the lock)."""
+        owner = self._owner
+        if owner is None:
+            return
+        m = self._motion
+        stopped = ""
+        if m is not None:
+            self._halt(time.monotonic())
+            stopped = f"; move {m.id} stopped"
+            self._final(
+                m.id, m.client, STATUS_STOPPED, "STOPPED", f"stopped before TGT_{m.id}: {why}"
+            )
+        self._owner = None
+        log.warning("robot server: %s no longer controls the robot: %s%s", owner.name, why, stopped)
+
+    def _check_owner(self, now: float) -> None:
+        """End the claim of a client that is gone or silent (holding the lock)."""
+        owner = self._owner
+        if owner is None:
+            return
+        if owner.closed or owner not in self._server.clients:
+            self._release("its client disconnected")
+            return
+        if self.client_timeout_s is None:
+            return
+        silent = now - self._last_rx.get(owner, now)
+        if silent > self.client_timeout_s:
+            why = (
+                f"silent for {silent:.1f} s (client_timeout_s {self.client_timeout_s:g} s); "
+                f"a controlling client must send at least a GET_STATUS every "
+                f"{self.client_timeout_s:g} s"
+            )
+            self._release(why)
+            self._status(
+                owner, SESSION, STATUS_TIME_OUT, "CLIENT_SILENT", f"control released: {why}"
+            )
+
+    def _denied(self, stream: IgtlStream, device: str, what: str) -> str | None:
+        """Why ``stream`` may not send ``device`` (another client controls the robot), logged
+        and recorded, or ``None`` when it may (holding the lock)."""
+        owner = self._owner
+        if owner is None or owner is stream:
+            return None
+        self.refused_count += 1
+        self.refusals.append(Refusal(stream.name, device, what, owner.name, time.monotonic()))
+        log.warning(
+            "robot server: refused %s %s from %s: the robot is controlled by %s",
+            device,
+            what,
+            stream.name,
+            owner.name,
+        )
+        return f"the robot is controlled by {owner.name}"
+
+    def _on_session(self, stream: IgtlStream, text: str) -> None:
+        word = text.strip().upper()
+        if word not in (CLAIM, RELEASE):
+            self._status(
+                stream,
+                SESSION,
+                STATUS_ILLEGAL,
+                "UNKNOWN_COMMAND",
+                f"unknown session command {text[:40]!r}; expected {CLAIM} or {RELEASE}",
+            )
+            return
+        if word == RELEASE and self._owner is None:
+            self._status(stream, SESSION, STATUS_OK, "RELEASED", "the robot is not controlled")
+            return
+        why = self._denied(stream, SESSION, word)
+        if why is not None:
+            self._status(stream, SESSION, STATUS_ACCESS_DENIED, ACCESS_DENIED, why)
+            return
+        if word == CLAIM:
+            if self._owner is None:
+                self._claim(stream, f"{SESSION} {CLAIM}")
+            self._status(
+                stream, SESSION, STATUS_OK, "CONTROLLING", f"controlled by {stream.name} (you)"
+            )
+            return
+        self._release(f"released by its client ({SESSION} {RELEASE})")
+        self._status(stream, SESSION, STATUS_OK, "RELEASED", "the robot is not controlled")
+
     # ---------------------------------------------------------------- messages from clients
 
     def _on_message(self, stream: IgtlStream, msg: Message) -> None:
@@ -516,6 +688,8 @@ class RobotServer:
                 self._on_target(stream, dev, content)
             elif isinstance(content, Text) and dev.startswith(COMMAND_PREFIX):
                 self._on_command(stream, dev, content.text)
+            elif isinstance(content, Text) and dev == SESSION:
+                self._on_session(stream, content.text)
             elif isinstance(content, Request) and msg.type == "GET_STATUS":
                 self._current_status(stream)
             else:
@@ -538,7 +712,8 @@ class RobotServer:
         i = self._check_id(stream, dev, TARGET_PREFIX)
         if i is None:
             return
-        fault = self._faults.popleft() if self._faults else None
+        watcher = self._owner is not None and self._owner is not stream
+        fault = self._faults.popleft() if self._faults and not watcher else None
         if fault is not None and fault.kind == "no_ack":
             log.info("robot server: dropping %s unanswered (fault)", dev)
             return
@@ -556,6 +731,12 @@ class RobotServer:
             )
             return
         self._last_id[stream] = i
+        denied = self._denied(stream, dev, "MOVE")
+        if denied is not None:  # before BUSY: a watcher is told it may not, not to wait
+            self._final(
+                i, stream, STATUS_ACCESS_DENIED, ACCESS_DENIED, f"refused, not moved: {denied}"
+            )
+            return
         if self._motion is not None:
             self._final(
                 i,
@@ -588,6 +769,8 @@ class RobotServer:
         except Unreachable as exc:
             self._final(i, stream, STATUS_NOT_FOUND, "UNREACHABLE", f"refused, not moved: {exc}")
             return
+        if self._owner is None:
+            self._claim(stream, f"its {dev} started a move")
         self._motion = _Motion(
             i,
             stream,
@@ -619,7 +802,11 @@ class RobotServer:
             )
             return
         self._last_id[stream] = i
-        if word != "STOP":
+        if word != "STOP":  # STOP is honoured from anyone: it cannot move the arm
+            denied = self._denied(stream, dev, word or "?")
+            if denied is not None:
+                self._status(stream, dev, STATUS_ACCESS_DENIED, ACCESS_DENIED, denied)
+                return
             self._status(
                 stream,
                 dev,
@@ -630,13 +817,22 @@ class RobotServer:
             return
         m = self._motion
         if m is not None:
+            if m.client is not stream:
+                log.warning(
+                    "robot server: %s STOP from %s (not in control) stops move %d of %s",
+                    dev,
+                    stream.name,
+                    m.id,
+                    m.client.name,
+                )
             self._halt(time.monotonic())
+            by = dev if m.client is stream else f"{dev} of {stream.name}"
             self._final(
                 m.id,
                 m.client,
                 STATUS_STOPPED,
                 "STOPPED",
-                f"stopped by {dev} before reaching TGT_{m.id}",
+                f"stopped by {by} before reaching TGT_{m.id}",
             )
         self._status(
             stream,

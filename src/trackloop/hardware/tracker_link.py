@@ -42,6 +42,12 @@ Link
     used) closes the stream; the call reconnects, at most ``reconnect_attempts`` times, and
     raises :class:`TrackerLinkError` (reason ``link``) with the reason when it cannot. Every
     wait has a deadline (see :meth:`TrackerLinkConfig.worst_case_s`).
+Other messages
+    Only TRANSFORMs are decoded. Every other message on the connection (STATUS keep-alives, an
+    ultrasound IMAGE that PLUS streams beside the poses) is read and its CRC checked as it
+    arrives, then dropped undecoded: it only tells that the link is alive. A PLUS stream of a
+    640x480 IMAGE at 30 fps beside the tool at 200 Hz is followed with every tool frame
+    handed out (``trackloop bench``, ``docs/tracker-link.md``).
 
 Events (``on_event(what, message)``, for the session log): ``connected``, ``dropped``,
 ``reconnected``, ``reconnect_failed``, ``stale``, ``not_measured``, ``refused``, ``version``
@@ -64,7 +70,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from trackloop.errors import InputError, NoMeasurement, NotRigidError
 from trackloop.geometry import transforms as tf
-from trackloop.hardware.igtl import IgtlError, Message, Transform, encode_request
+from trackloop.hardware.igtl import (
+    Header,
+    IgtlError,
+    Message,
+    Transform,
+    body_crc,
+    encode_request,
+)
 from trackloop.hardware.transport import IgtlStream, connect, report_event
 from trackloop.targeting import checks
 from trackloop.targeting.protocols import Measurement
@@ -106,6 +119,13 @@ _MAX_BACKOFF_S = 2.0
 #: Time a server may go on sending version 1 after the handshake (PLUS switches a client to
 #: version 2 once it has read the client's version 2 message), seconds.
 _UPGRADE_GRACE_S = 1.0
+
+
+def _transforms_only(header: Header) -> bool:
+    """Which messages the link decodes: TRANSFORMs. The others (PLUS's STATUS keep-alives, an
+    ultrasound IMAGE on the same connection, ...) only tell that the link is alive: the stream
+    checks their CRC and drops them undecoded."""
+    return header.type == "TRANSFORM"
 
 
 class TrackerLinkError(NoMeasurement):
@@ -663,10 +683,14 @@ class IgtlTracker:
     def _try_connect(self) -> str | None:
         """Connect and handshake; ``None`` on success, else why not."""
         c = self.config
+        # Load the compiled CRC (numba, from its disk cache) now rather than on the first message,
+        # inside a frame's deadline; after the first time, a call of a few microseconds.
+        body_crc(b"")
         try:
             stream = connect(c.host, c.port, timeout_s=c.connect_timeout_s)
         except IgtlError as exc:
             return str(exc)
+        stream.decode_if = _transforms_only
         try:
             # PLUS answers a client in version 2 (with TransformStatus) only once the client
             # has sent a version 2 message itself.

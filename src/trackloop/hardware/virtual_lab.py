@@ -42,10 +42,10 @@ from trackloop.calibration.handeye import Calibration, Method, MotionDiversity, 
 from trackloop.calibration.io import calibration_to_json
 from trackloop.errors import InputError
 from trackloop.geometry import transforms as tf
-from trackloop.hardware.igtl import IgtlError, Message, Request, encode_status, encode_transform
+from trackloop.hardware.igtl import Message, Request, encode_status, encode_transform
 from trackloop.hardware.robot_link import DEFAULT_ROBOT_PORT
 from trackloop.hardware.robot_server import RobotServer
-from trackloop.hardware.transport import IgtlServer, IgtlStream
+from trackloop.hardware.transport import DEFAULT_MAX_CLIENTS, IgtlServer, IgtlStream
 from trackloop.models import kinematics as kin
 from trackloop.models import robot_twin as twin
 from trackloop.models import tracker as trk
@@ -54,6 +54,7 @@ from trackloop.validate import is_number, is_whole
 
 __all__ = [
     "DEFAULT_TRACKER_PORT",
+    "MAX_CLIENTS_LIMIT",
     "TRANSFORM_STATUS",
     "CalibrationErrorSettings",
     "PlusTrackerServer",
@@ -83,7 +84,8 @@ TRANSFORM_STATUS: Final[Mapping[int, str]] = {
 }
 #: Angle the target is turned about the tool axis with ``drf_faces_away``, degrees.
 FACES_AWAY_DEG: Final[float] = 90.0
-_SEND_TIMEOUT_S = 0.2
+#: Most clients a virtual-lab server may be configured to serve at once.
+MAX_CLIENTS_LIMIT: Final[int] = 256
 _MAX_RATE_HZ = 1000.0
 _MAX_LENGTH_MM = 10_000.0
 
@@ -252,11 +254,13 @@ class TrackerServerSettings:
     tool_name: str = "ToolToTracker"
     reference_name: str = "ReferenceToTracker"
     target_name: str = "TargetToTracker"
+    max_clients: int = DEFAULT_MAX_CLIENTS
 
     def __post_init__(self) -> None:
         _set(
             self,
             port=_int(self.port, "port", 0, 65535),
+            max_clients=_int(self.max_clients, "max_clients", 1, MAX_CLIENTS_LIMIT),
             rate_hz=_num(self.rate_hz, "rate_hz", 0.0, _MAX_RATE_HZ, lo_open=True),
             frames=_int(self.frames, "frames", 1, 10_000),
             noise=_flag(self.noise, "noise"),
@@ -283,11 +287,13 @@ class RobotServerSettings:
     move_duration_s: float = 0.5
     stream_joints: bool = True
     client_timeout_s: float = 2.0
+    max_clients: int = DEFAULT_MAX_CLIENTS
 
     def __post_init__(self) -> None:
         _set(
             self,
             port=_int(self.port, "port", 0, 65535),
+            max_clients=_int(self.max_clients, "max_clients", 1, MAX_CLIENTS_LIMIT),
             rate_hz=_num(self.rate_hz, "rate_hz", 0.0, _MAX_RATE_HZ, lo_open=True),
             move_duration_s=_num(self.move_duration_s, "move_duration_s", 0.0, 60.0),
             stream_joints=_flag(self.stream_joints, "stream_joints"),
@@ -543,6 +549,14 @@ class PlusTrackerServer:
         identity with ``TransformStatus`` (v2 clients) saying why.
     keepalive_s : float
         A client sent nothing for this long gets an empty STATUS keep-alive (PLUS: 0.25 s).
+    max_clients : int
+        Clients served at once (Slicer connectors, loggers, ``trackloop target``); further ones
+        are told the server is full and closed.
+
+    Every message goes through the server's per-client send queues
+    (:class:`~trackloop.hardware.transport.IgtlServer`): a frame is encoded once per header
+    version and queued for every client, so a client that stops reading is dropped (logged)
+    and never delays the stream to the others.
 
     Attributes
     ----------
@@ -563,6 +577,7 @@ class PlusTrackerServer:
         frames: int = 1,
         send_valid_only: bool = True,
         keepalive_s: float = 0.25,
+        max_clients: int = DEFAULT_MAX_CLIENTS,
     ) -> None:
         self.model = model
         self.tools = tuple(tools)
@@ -576,7 +591,9 @@ class PlusTrackerServer:
         self.frame_count = 0
         self._last_sent: dict[IgtlStream, float] = {}
         self._stop = threading.Event()
-        self._server = IgtlServer(host, port, allow_remote=allow_remote, on_message=self._reply)
+        self._server = IgtlServer(
+            host, port, allow_remote=allow_remote, on_message=self._reply, max_clients=max_clients
+        )
         self.host, self.port = self._server.host, self._server.port
         self._thread = threading.Thread(
             target=self._run, name=f"tracker-server-{self.port}", daemon=True
@@ -593,16 +610,18 @@ class PlusTrackerServer:
         """The clients connected now."""
         return self._server.clients
 
+    @property
+    def server(self) -> IgtlServer:
+        """The OpenIGTLink server underneath (its clients, the ones it dropped or refused)."""
+        return self._server
+
     def _reply(self, stream: IgtlStream, msg: Message) -> None:
-        """PLUS answers ``GET_STATUS``; everything else a client sends only sets the header
-        version it gets (read by the stream itself)."""
+        """PLUS answers ``GET_STATUS`` (queued after the frames already queued for that client);
+        everything else a client sends only sets the header version it gets (read by the
+        stream itself)."""
         if isinstance(msg.content, Request) and msg.type == "GET_STATUS":
             v = 2 if stream.remote_version == 2 else 1
-            try:
-                stream.send(encode_status(msg.device, 1, time.time(), version=v), _SEND_TIMEOUT_S)
-            except IgtlError as exc:
-                log.info("tracker server: dropping %s: %s", stream.name, exc)
-                stream.close()
+            self._server.send(stream, encode_status(msg.device, 1, time.time(), version=v))
 
     def _frame(self) -> tuple[bytes, bytes]:
         """One frame of every tool, as (version 1, version 2) wire bytes."""
@@ -634,14 +653,11 @@ class PlusTrackerServer:
         return b"".join(v1), b"".join(v2)
 
     def _send(self, client: IgtlStream, data: bytes, now: float) -> None:
+        """Queue ``data`` for ``client`` (never waits on its socket)."""
         if not data or client.closed:
             return
-        try:
-            client.send(data, _SEND_TIMEOUT_S)
+        if self._server.send(client, data):
             self._last_sent[client] = now
-        except IgtlError as exc:
-            log.info("tracker server: dropping %s: %s", client.name, exc)
-            client.close()
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
@@ -741,6 +757,7 @@ class VirtualLab:
             move_duration_s=r.move_duration_s,
             stream_joints=r.stream_joints,
             client_timeout_s=r.client_timeout_s,
+            max_clients=r.max_clients,
         )
         t = cfg.tracker_server
         model = self.scene.tracker if t.noise else replace(self.scene.tracker, fle_sigma_mm=0.0)
@@ -763,6 +780,7 @@ class VirtualLab:
                 frames=t.frames,
                 send_valid_only=t.send_valid_only,
                 keepalive_s=t.keepalive_s,
+                max_clients=t.max_clients,
             )
         except BaseException:
             self.robot_server.close()

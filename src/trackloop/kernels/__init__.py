@@ -5,13 +5,15 @@ it computes: :mod:`trackloop.kernels.paper` is the fused recursion of
 :func:`trackloop.studies.engine.run_batch` (rigid quaternion path), :mod:`trackloop.kernels.ik`
 the forward and inverse kinematics of :mod:`trackloop.models.kinematics`,
 :mod:`trackloop.kernels.tracker` the measurement of :func:`trackloop.models.tracker.measure`,
-and :mod:`trackloop.kernels.twin` the step of
-:func:`trackloop.studies.lab_engine.run_twin_batch`. ``tests/kernels`` compares each pair
-trial by trial.
+:mod:`trackloop.kernels.twin` the step of :func:`trackloop.studies.lab_engine.run_twin_batch`,
+and :mod:`trackloop.kernels.crc` the CRC-64 of OpenIGTLink bodies,
+:func:`trackloop.hardware.igtl.crc64` (pure Python). ``tests/kernels`` compares each pair
+trial by trial (value by value for the CRC).
 
 Choosing the implementation
 ---------------------------
-Functions that have both take ``backend="numpy" | "compiled"``; ``None`` (the default) means:
+Functions that have both take ``backend="numpy" | "compiled"`` (``"numpy"`` names the oracle,
+pure Python for the CRC); ``None`` (the default) means:
 the innermost :func:`using` block, else the environment variable ``TRACKLOOP_KERNELS``, else
 ``"compiled"`` when numba imports and ``"numpy"`` when it does not (:func:`resolve`).
 
@@ -29,10 +31,10 @@ Each kernel is compiled on its first call and cached on disk (``cache=True``, in
 again; a change to a kernel's source compiles it again. :func:`warm_up` does that for every
 kernel on tiny inputs and returns the seconds it took, so that timings can leave it out. On
 the shared 2-core development machine a compile from nothing took about 75 s in all (paper
-4 s, IK 33 s, tracker 12 s, twin step 27 s), a load from the cache 0.4 s. Small helpers are
-inlined (``inline="always"``) where numba's call, with its array arguments, would cost more
-than the work (about 200 ns per call of the IK's per-trial solver); the IK's damped step is
-not, which cut the IK's compile time by a third to a half for no measurable cost.
+4 s, IK 33 s, tracker 12 s, twin step 27 s, CRC 0.6 s), a load from the cache 0.4 s. Small
+helpers are inlined (``inline="always"``) where numba's call, with its array arguments, would
+cost more than the work (about 200 ns per call of the IK's per-trial solver); the IK's damped
+step is not, which cut the IK's compile time by a third to a half for no measurable cost.
 
 >>> resolve("numpy")
 'numpy'
@@ -147,12 +149,13 @@ def warm_up() -> dict[str, float]:
     """Compile (or load from the disk cache) every kernel on tiny inputs.
 
     Returns the wall time of each group, seconds: ``{"paper": ..., "ik": ..., "tracker": ...,
-    "twin": ...}``. A second call in the same process costs next to nothing.
+    "twin": ..., "crc": ...}``. A second call in the same process costs next to nothing.
     """
-    from trackloop.kernels import ik, paper, tracker, twin
+    from trackloop.kernels import crc, ik, paper, tracker, twin
 
     out: dict[str, float] = {}
-    for name, mod in (("paper", paper), ("ik", ik), ("tracker", tracker), ("twin", twin)):
+    groups = (("paper", paper), ("ik", ik), ("tracker", tracker), ("twin", twin), ("crc", crc))
+    for name, mod in groups:
         t0 = time.perf_counter()
         mod.warm_up()
         out[name] = time.perf_counter() - t0

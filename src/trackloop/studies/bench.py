@@ -8,10 +8,15 @@ SVD re-orthonormalisation, input checks on every move, as a user's own script wo
 The compiled kernels (:mod:`trackloop.kernels`) are timed side by side with the numpy oracle on
 the same input, at each thread count asked for, after :func:`trackloop.kernels.warm_up` (its
 time is reported apart), and their results are compared with the oracle's trial by trial.
+
+The tracker link's reading is timed twice: the CRC-64 of OpenIGTLink bodies, compiled beside the
+pure-Python oracle (:func:`bench_crc`), and the link itself following a PLUS-like stream of an
+ultrasound IMAGE beside the tool, served from a process of its own (:func:`bench_tracker_stream`).
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from collections.abc import Callable
@@ -557,4 +562,139 @@ def bench_study(trials: int, workers: int = 1, timeout_s: float = 3600.0) -> dic
         "trials_per_s": done / wall if wall > 0 else float("nan"),
         "peak_rss_mb": own,
         "worker_peak_rss_mb": largest_worker if workers > 1 and largest_worker > 0 else None,
+    }
+
+
+def bench_crc(
+    kib: int = 2048, repeat: int = 3, seed: int = 0, compiled: bool = True
+) -> dict[str, Any]:
+    """CRC-64/ECMA-182 throughput on ``kib`` KiB of random bytes: the pure-Python
+    :func:`~trackloop.hardware.igtl.crc64` and, with ``compiled``, the compiled
+    :func:`~trackloop.kernels.crc.crc64_compiled` (after a warm-up call), each the median of
+    ``repeat`` runs, in MB/s (10^6 bytes per second); the compiled one passes over the bytes as
+    many times as it takes to run for 0.1 s at least. ``equal``: the two gave the same value."""
+    from trackloop.hardware.igtl import crc64
+
+    data = np.random.default_rng([seed, 64]).integers(0, 256, kib * 1024, dtype=np.uint8).tobytes()
+    n = len(data)
+    py_s, py_runs, py_value = _median_time(lambda: crc64(data), repeat)
+    out: dict[str, Any] = {
+        "bytes": n,
+        "python_mb_s": n / py_s / 1e6,
+        "python_runs_s": py_runs,
+        "compiled_mb_s": None,
+        "ratio": None,
+        "equal": None,
+    }
+    if compiled:
+        from trackloop.kernels.crc import crc64_compiled
+
+        value = crc64_compiled(data)
+        t0 = time.perf_counter()
+        crc64_compiled(data)
+        passes = max(1, int(0.1 / max(time.perf_counter() - t0, 1e-9)) + 1)
+
+        def run() -> None:
+            for _ in range(passes):
+                crc64_compiled(data)
+
+        c_s, c_runs, _ = _median_time(run, repeat)
+        out["compiled_mb_s"] = passes * n / c_s / 1e6
+        out["compiled_passes"] = passes
+        out["compiled_runs_s"] = c_runs
+        out["ratio"] = out["compiled_mb_s"] / out["python_mb_s"]
+        out["equal"] = value == py_value
+    return out
+
+
+def bench_tracker_stream(
+    seconds: float = 3.0,
+    tool_hz: float = 200.0,
+    image_fps: float = 30.0,
+    compiled: bool = True,
+) -> dict[str, Any]:
+    """:class:`~trackloop.hardware.tracker_link.IgtlTracker` on a PLUS-like stream: the tool's
+    TRANSFORM at ``tool_hz`` and a 640x480 8-bit IMAGE at ``image_fps`` on one connection for
+    ``seconds``, from :mod:`trackloop.hardware.plus_peer` in a process of its own.
+
+    The tracker hands out tool frames (``read_frame``) as fast as they come; the figures are
+    those of the hand-outs: tool frames received of those
+    sent, whether in order with none missing, the gaps between consecutive ones (longest,
+    median, 99th percentile, ms; ``longest_own_gap_ms``: the longest once the time the reader
+    or the server waited for a core in it is taken off, the link's own share on a loaded
+    machine), how late each was handed out after its scheduled time
+    (latency, ms), the reader's CPU time over the stream (percent of one core) and both
+    processes' time waiting for a core (run-queue wait, ms). Without ``compiled``, the link
+    reads with the pure-Python CRC (as before the compiled one).
+    """
+    import contextlib
+
+    from trackloop.hardware.plus_peer import StreamPlan, run_queue_wait_s, start
+    from trackloop.hardware.tracker_link import IgtlTracker, TrackerLinkError
+
+    plan = StreamPlan(seconds=seconds, tool_hz=tool_hz, image_fps=image_fps)
+    handed: list[float] = []
+    numbers: list[int] = []
+    stamps: list[float] = []
+    reader_waits: list[float] = []
+    server_waits: list[float] = []
+    stopped: str | None = None
+    backend = contextlib.nullcontext() if compiled else kernels.using("numpy")
+    with start(plan) as peer, backend:
+        tracker = IgtlTracker(port=peer.port, tool=plan.tool, reconnect_attempts=0)
+        with tracker:
+            until = time.monotonic() + plan.seconds + 2 * plan.grace_s + 1.0
+            wait0, cpu0, wall0 = run_queue_wait_s(), time.process_time(), time.monotonic()
+            while len(handed) < plan.tool_frames:
+                if time.monotonic() >= until:
+                    stopped = "out of time"
+                    break
+                try:
+                    f = tracker.read_frame(timeout_s=1.0)
+                except TrackerLinkError as exc:
+                    stopped = str(exc)
+                    break
+                if f is None:
+                    stopped = "no tool frame for 1 s"
+                    break
+                handed.append(time.monotonic())
+                reader_waits.append(run_queue_wait_s())
+                numbers.append(round(float(f.T[0, 3])) - 1)
+                server_waits.append(float(f.T[1, 3]) / 1e3)
+                stamps.append(f.timestamp if f.timestamp is not None else math.nan)
+            cpu = time.process_time() - cpu0
+            wall = time.monotonic() - wall0
+            reader_wait = run_queue_wait_s() - wait0
+        sent = peer.result()
+    h = np.asarray(handed)
+    gaps = np.diff(h) * 1e3 if h.size > 1 else np.array([math.nan])
+    # the part of each gap that either process spent waiting for a core (another process had
+    # it): the rest is the link's own
+    waited = np.diff(reader_waits) + np.maximum(np.diff(server_waits), 0.0) if h.size > 1 else 0
+    own = gaps - np.asarray(waited) * 1e3
+    late = (h - np.asarray(stamps)) * 1e3 if h.size else np.array([math.nan])
+    return {
+        "seconds": plan.seconds,
+        "tool_hz": plan.tool_hz,
+        "image_fps": plan.image_fps,
+        "image_rows": plan.image_rows,
+        "image_cols": plan.image_cols,
+        "image_bytes": plan.image_bytes,
+        "stream_mb_s": sent["bytes_sent"] / max(sent["elapsed_s"], 1e-9) / 1e6,
+        "tool_sent": sent["tool_sent"],
+        "tool_planned": plan.tool_frames,
+        "images_sent": sent["images_sent"],
+        "tool_received": len(handed),
+        "in_order": numbers == list(range(len(numbers))),
+        "longest_gap_ms": float(np.max(gaps)),
+        "median_gap_ms": float(np.median(gaps)),
+        "p99_gap_ms": float(np.percentile(gaps, 99)),
+        "longest_own_gap_ms": float(np.max(own)),
+        "latency_max_ms": float(np.max(late)),
+        "latency_median_ms": float(np.median(late)),
+        "reader_cpu_percent": 100.0 * cpu / wall if wall > 0 else math.nan,
+        "reader_run_queue_wait_ms": reader_wait * 1e3,
+        "server_run_queue_wait_ms": sent["run_queue_wait_ms"],
+        "crc": "compiled" if compiled else "python",
+        "stopped": stopped or sent["stopped"],
     }
