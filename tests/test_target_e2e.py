@@ -148,9 +148,15 @@ def test_bad_input_is_one_line_and_overwrites_nothing(lab: Lab) -> None:
 
 
 def test_line_of_sight_lost_when_the_drf_turns_away(tmp_path: Path) -> None:
-    lab = start_lab(tmp_path, "[scene]\ndrf_faces_away = true\n")
+    """The target turned 80° about the tool axis: the tool DRF leaves the view (at ~59°) on the
+    way; a refining run (its moves shortened to 30°, inside a ball raised on purpose) loses it."""
+    lab = start_lab(tmp_path, "[scene]\ntarget_rotvec_deg = [0.0, 0.0, 80.0]\n")
     try:
-        cfg = target_config(lab, extra="max_step_deg = 120.0\nmax_step_mm = 50.0\n")
+        cfg = target_config(
+            lab,
+            extra="max_step_deg = 30.0\nmax_step_mm = 50.0\nmax_travel_deg = 90.0\n"
+            'max_travel_mm = 80.0\n[loop]\nstrategy = "refine"\n',
+        )
         proc = run_target(cfg)
     finally:
         lab.stop()
@@ -261,3 +267,34 @@ def test_refine_reaches_past_the_paper_limit_and_saves_its_calibration(tmp_path:
         assert proc.returncode == 2 and "Traceback" not in proc.stderr
     finally:
         lab.stop()
+
+
+def test_ctrl_c_mid_move_stops_the_arm_and_ends_the_log(tmp_path: Path) -> None:
+    """SIGINT while the robot moves: a STOP goes to the robot, the log gets its end line
+    (`interrupted`), exit 130, and no command follows."""
+    lab = start_lab(tmp_path, move_s=1.5)
+    try:
+        cfg = target_config(lab, name="int.toml")
+        cfg.write_text(cfg.read_text() + "[loop]\ntol_mm = 1e-6\n", encoding="utf-8")
+        proc = subprocess.Popen(
+            [*TRACKLOOP, "target", "--config", str(cfg)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        log = tmp_path / "int.toml.jsonl"
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and (
+            not log.exists() or b'"what":"ack"' not in log.read_bytes()
+        ):
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        lab.stop()
+    assert proc.returncode == 130, out + err
+    s = read_session(log)
+    assert s.end is not None and s.end["outcome"] == "interrupted"
+    whats = [e["what"] for e in s.events]
+    assert "stop_sent" in whats
+    assert sum(1 for e in s.events if e["what"] == "sent") == 1  # nothing after the first move

@@ -29,7 +29,12 @@ from trackloop.targeting import checks
 from trackloop.targeting.loop import IterationRecord, LoopResult, TargetingLoop
 from trackloop.targeting.stopping import Decision, StopRule
 from trackloop.targeting.strategies import RefinedCalibration, Strategy
-from trackloop.targeting.supervisor import SafetyLimits, Supervisor
+from trackloop.targeting.supervisor import (
+    SafetyLimits,
+    Supervisor,
+    check_rule,
+    check_workspace_reach,
+)
 from trackloop.validate import number, whole
 
 Array = NDArray[np.float64]
@@ -195,7 +200,7 @@ class TargetConfig:
         lp = _table(d.get("loop", {}), f"{source}: loop", _LOOP_KEYS)
         rule = _prefixed(
             f"{source}: loop",
-            lambda: StopRule(**{k: lp[k] for k in _RULE_KEYS if k in lp}),
+            lambda: check_rule(StopRule(**{k: lp[k] for k in _RULE_KEYS if k in lp})),
         )
         gain = _prefixed(
             f"{source}: loop",
@@ -215,6 +220,10 @@ class TargetConfig:
             lambda: number(tool_length, "tool_length_mm", non_negative=True),
         )
         safety = _prefixed(f"{source}: safety", lambda: SafetyLimits(**sf))
+        if kinematics is not None:
+            model = kin.ROBOTS[kinematics].with_tool(kin.straight_tool(tool_length))
+            reach = abs(float(model.d_mm[0])) + model.reach_bound_mm
+            _prefixed(f"{source}: safety", lambda: check_workspace_reach(safety, reach))
         return TargetConfig(
             calibration=calibration,
             log=path("log"),
@@ -278,17 +287,11 @@ class RunResult:
     refined_calibration: Path | None = None
 
 
-class _DryRun(RobotError):
-    """Raised by the dry-run robot in place of the first move (never sent)."""
-
-
 class _Robot:
-    """The robot link as the loop sees it: logs each acknowledged move; in a dry run, keeps the
-    first command and sends nothing."""
+    """The robot link as the loop sees it: logs each acknowledged move."""
 
-    def __init__(self, link: Any, log: Any, dry_run: bool) -> None:
-        self.link, self.log, self.dry_run = link, log, dry_run
-        self.first_command: Array | None = None
+    def __init__(self, link: Any, log: Any) -> None:
+        self.link, self.log = link, log
 
     def pose(self) -> Any:
         return self.link.pose()
@@ -298,9 +301,6 @@ class _Robot:
         return joints() if callable(joints) else None
 
     def move(self, T_base_tcp: Array) -> None:
-        if self.dry_run:
-            self.first_command = np.array(T_base_tcp)
-            raise _DryRun("dry run: the first move is shown, not sent")
         self.link.move(T_base_tcp)
         self.log.event(
             "robot", "move_done", "move settled", ack=getattr(self.link, "last_ack", None)
@@ -316,6 +316,8 @@ def _strategy(lp: dict[str, Any], gain: float) -> Strategy:
     noise = {k: lp[k] for k in ("noise_mm", "noise_deg") if k in lp}
     if noise and name != "refine":
         raise InputError(f"{next(iter(noise))}: applies to strategy = 'refine' only")
+    for k, v in noise.items():  # a huge noise would switch the refinement's guards off
+        number(v, k, positive=True, at_most=1.0)
     return Strategy(
         name,
         gain=gain,
@@ -420,7 +422,8 @@ def run_target(
     strategy = cfg.strategy
     if strategy.name == "refine" and not strategy.step.bounded:
         # a refining run expects large first corrections from a poor calibration: its moves are
-        # shortened to the supervisor's step limits rather than refused by them
+        # shortened to the supervisor's step limits (and into its travel ball) rather than
+        # refused by them
         from dataclasses import replace
 
         from trackloop.targeting.strategies import StepLimit
@@ -445,6 +448,7 @@ def run_target(
     with SessionLog.create(
         log_path, config={**cfg.to_dict(), "dry_run": dry_run}, calibration=cal_doc
     ) as log:
+        tracker = robot_link = None
 
         def event(source: str) -> Callable[[str, str], None]:
             def on_event(what: str, message: str) -> None:
@@ -453,7 +457,17 @@ def run_target(
 
             return on_event
 
+        closed: list[Any] = []
+
+        def close_links() -> None:
+            for link in (robot_link, tracker):
+                close = getattr(link, "close", None)
+                if callable(close) and not any(link is c for c in closed):
+                    closed.append(link)
+                    close()
+
         def finish(outcome: Outcome, message: str, res: LoopResult | None, **kw: Any) -> RunResult:
+            close_links()  # their last events go before the end line, which is the last
             if (
                 refined_path is not None
                 and res is not None
@@ -484,7 +498,6 @@ def run_target(
             )
             return RunResult(outcome, message, res, log_path, **kw)
 
-        tracker = robot_link = None
         try:
             try:
                 tracker = (open_tracker or _open_tracker)(cfg.tracker, event("tracker"))
@@ -492,33 +505,46 @@ def run_target(
             except (TrackloopError, OSError) as exc:
                 kind = Outcome.ROBOT_ERROR if tracker is not None else Outcome.TRACKING_LOST
                 return finish(kind, f"cannot connect: {exc}", None)
+            if cfg.kinematics is not None:
+                missing = _joints_missing(robot_link)
+                if missing:
+                    return finish(Outcome.ROBOT_ERROR, missing, None)
             try:
                 target = _read_target(cfg, tracker)
             except NoMeasurement as exc:
                 return finish(Outcome.TRACKING_LOST, f"target: {exc}", None)
             log.event("session", "target", "target pose read", T_tracker_target=target)
             supervisor = Supervisor(cfg.safety, _model(cfg))
-            robot = _Robot(robot_link, log, dry_run)
+            robot = _Robot(robot_link, log)
             seen_events = 0
 
             def on_record(rec: IterationRecord) -> None:
                 nonlocal seen_events
-                log.iteration(**record_fields(rec))
                 for ev in supervisor.events[seen_events:]:
                     log.event("supervisor", ev.kind, ev.message, moves=ev.moves)
+                    if ev.kind == "remeasured":
+                        say(f"  [supervisor] {ev.kind}: {ev.message}")
                 seen_events = len(supervisor.events)
+                log.iteration(**record_fields(rec))
                 say(_line(rec))
 
-            res = loop.run(robot, tracker, target, supervisor=supervisor, on_record=on_record)
-            if dry_run and robot.first_command is not None:
-                return finish(
-                    Outcome.DRY_RUN,
-                    "dry run: the first move was computed and checked, not sent",
-                    res,
-                    first_command=robot.first_command,
-                )
+            res = loop.run(
+                robot,
+                tracker,
+                target,
+                supervisor=supervisor,
+                on_record=on_record,
+                dry_run=dry_run,
+            )
             outcome = OUTCOMES[res.stop_reason]
             message = res.message or res.stop_reason.label
+            if res.stop_reason is Decision.DRY_RUN:
+                return finish(
+                    outcome,
+                    "the first move was computed and checked, not sent",
+                    res,
+                    first_command=res.records[-1].T_base_tcp_next,
+                )
             if outcome is Outcome.REACHED:
                 message = (
                     f"reached after {res.iterations} moves: {res.final_mm:.3f} mm, "
@@ -526,13 +552,29 @@ def run_target(
                 )
             return finish(outcome, message, res)
         except KeyboardInterrupt:
+            stop_now = getattr(robot_link, "stop_now", None)
+            if callable(stop_now):  # a move may be in flight: the arm stops where it is
+                stop_now("the operator pressed Ctrl-C")
             finish(Outcome.INTERRUPTED, "interrupted (Ctrl-C): no further command sent", None)
             raise
         finally:
-            for link in (robot_link, tracker):
-                close = getattr(link, "close", None)
-                if callable(close):
-                    close()
+            close_links()
+
+
+def _joints_missing(robot_link: Any) -> str:
+    """Why the reachability check cannot work on this robot (``""`` when it can)."""
+    joints = getattr(robot_link, "joints", None)
+    try:
+        q = joints() if callable(joints) else None
+    except RobotError as exc:
+        return f"safety.kinematics is set, but the robot's joints cannot be read: {exc}"
+    if q is not None:
+        return ""
+    return (
+        "safety.kinematics is set (the reachability check of every command), but the robot "
+        "streams no CURRENT_JOINTS: turn on its joint stream (docs/robot-protocol.md), or "
+        "remove safety.kinematics to leave reachability to the robot's own check"
+    )
 
 
 def _model(cfg: TargetConfig) -> Any:

@@ -43,11 +43,18 @@ def number(
     non_negative: bool = False,
     below: float | None = None,
     above: float | None = None,
+    at_most: float | None = None,
+    at_least: float | None = None,
 ) -> float:
     """``value`` as a finite ``float``, or :class:`InputError` naming ``name``.
 
     ``positive`` requires ``> 0``, ``non_negative`` ``>= 0``; ``above`` / ``below`` are strict
-    bounds.
+    bounds; ``at_most`` / ``at_least`` are documented caps (inclusive), and the message says so.
+
+    >>> number(60.0, "max_step_mm", positive=True, at_most=50.0)
+    Traceback (most recent call last):
+    ...
+    trackloop.errors.InputError: max_step_mm: at most 50 (a documented cap), got 60
     """
     if not is_number(value):
         raise InputError(f"{name}: expected a number, got {value!r}")
@@ -64,6 +71,10 @@ def number(
         raise InputError(f"{name}: expected a number above {above:g}, got {v:g}")
     if below is not None and v >= below:
         raise InputError(f"{name}: expected a number below {below:g}, got {v:g}")
+    if at_most is not None and v > at_most:
+        raise InputError(f"{name}: at most {at_most:g} (a documented cap), got {v:g}")
+    if at_least is not None and v < at_least:
+        raise InputError(f"{name}: at least {at_least:g} (a documented cap), got {v:g}")
     return v
 
 

@@ -151,10 +151,10 @@ def test_each_gate_has_its_own_message():
     assert res.records[-1].T_base_tcp_next is not None  # what was refused is logged
 
     sup = Supervisor(
-        SafetyLimits(max_step_mm=100, workspace_min_mm=(0, 0, 0), workspace_max_mm=(10, 10, 10))
+        SafetyLimits(max_step_mm=50, workspace_min_mm=(0, 0, 0), workspace_max_mm=(10, 10, 10))
     )
     with pytest.raises(SafetyStop, match=r"workspace: .*outside the box"):
-        sup.check_command(np.eye(4), tf.make_pose(np.eye(3), [20.0, 5.0, 5.0]), 0)
+        sup.check_command(np.eye(4), tf.make_pose(np.eye(3), [15.0, 5.0, 5.0]), 0)
     with pytest.raises(SafetyStop, match="pose check"):
         sup.check_command(np.eye(4), 2 * np.eye(4), 0)
     with pytest.raises(SafetyStop, match="tracking quality: 2 markers"):
@@ -187,12 +187,15 @@ def test_reachability_with_a_kinematic_model():
     model = kin.kuka_lwr4plus(kin.straight_tool(100.0))
     q = np.radians([0.0, -30.0, 0.0, 80.0, 0.0, -70.0, 0.0])
     B = kin.fk(model, q)
-    sup = Supervisor(SafetyLimits(max_step_mm=1e4, max_step_deg=179.0), kinematics=model)
+    sup = Supervisor(SafetyLimits(max_step_mm=50.0, max_step_deg=30.0), kinematics=model)
     sup.check_command(B, B @ tf.make_pose(np.eye(3), [0.0, 0.0, 2.0]), 0, q)
-    with pytest.raises(SafetyStop, match="reachability"):
-        sup.check_command(B, tf.make_pose(B[:3, :3], [3000.0, 0.0, 0.0]), 0, q)
     with pytest.raises(SafetyStop, match="reports no joints"):
         sup.check_command(B, B, 0, None)
+    # nearly stretched: 2 mm further out along the arm is beyond its reach
+    q_out = np.radians([0.0, 10.0, 0.0, 5.0, 0.0, 5.0, 0.0])
+    B_out = kin.fk(model, q_out)
+    with pytest.raises(SafetyStop, match="reachability"):
+        sup.check_command(B_out, B_out @ tf.make_pose(np.eye(3), [0.0, 0.0, 2.0]), 0, q_out)
 
 
 def test_robot_errors_and_stale_tracking_end_the_run_with_their_own_reason():

@@ -39,6 +39,16 @@ def _fmt_row(it: dict[str, Any]) -> tuple[str, str, str, str, str]:
     )
 
 
+def _moves_done(end: dict[str, Any], iterations: list[dict[str, Any]]) -> str:
+    """``"3 moves"`` from the end line, or counted from the iterations when the run ended
+    before the loop did (an interrupted run: its end line has no count)."""
+    n = end.get("iterations")
+    if isinstance(n, int) and not isinstance(n, bool):
+        return f"{n} move{'s' if n != 1 else ''}"
+    sent = sum(1 for it in iterations if it.get("decision") == "move")
+    return f"{sent} move{'s' if sent != 1 else ''} commanded (counted from the log)"
+
+
 def plot_residuals(iterations: list[dict[str, Any]], path: Path, title: str) -> None:
     import matplotlib
 
@@ -111,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         e = s.end
         console.print(
             f"outcome: {e.get('outcome')} (exit code {e.get('exit_code')}) after "
-            f"{e.get('iterations')} moves, final {_args.num(e.get('final_mm'), '.3f')} mm / "
+            f"{_moves_done(e, s.iterations)}, final {_args.num(e.get('final_mm'), '.3f')} mm / "
             f"{_args.num(e.get('final_deg'), '.4f')} deg"
             + (f": {e['message']}" if e.get("message") else "")
         )

@@ -50,7 +50,7 @@ from trackloop.targeting.strategies import (
     check_strategy,
     shorten,
 )
-from trackloop.targeting.supervisor import Supervisor
+from trackloop.targeting.supervisor import MotionStop, Supervisor
 
 Array = NDArray[np.float64]
 
@@ -171,12 +171,22 @@ class TargetingLoop:
         T_tracker_target: ArrayLike,
         supervisor: Supervisor | None = None,
         on_record: Callable[[IterationRecord], None] | None = None,
+        dry_run: bool = False,
     ) -> LoopResult:
         """Run the loop until a stop rule holds.
 
         Each iteration reads ``robot.pose()`` and the tracker (``measure()`` where it has one,
         else ``measure_tool()``), checks both, then either stops or computes the command, has
         the ``supervisor`` check it and sends it with ``robot.move()``.
+
+        With a supervisor, every iteration also checks, for every strategy, that the robot
+        settled where it was commanded, that it did not move while the tracker measured (a
+        second pose read after the measurement), and that the motion the tracker saw is the
+        commanded one (:meth:`~trackloop.targeting.supervisor.Supervisor.observe_motion`); a
+        measurement that fails the last check is taken again once (one bad frame does not end a
+        run), and a second failure stops the run with the check's own reason. The first
+        residual must lie inside the supervisor's travel ball, and a strategy that shortens its
+        moves (a bounded ``step``) also shortens them into that ball.
 
         Parameters
         ----------
@@ -193,6 +203,9 @@ class TargetingLoop:
             the move leaves it logged; a move the robot then refuses or fails is followed by a
             record of the same iteration with that stop reason (``result.records`` keeps only
             the latter).
+        dry_run : bool
+            Compute and check the first command (the supervisor included), then stop with
+            ``dry_run`` without sending it.
 
         Returns
         -------
@@ -200,8 +213,10 @@ class TargetingLoop:
             Never raises for what the devices do: a lost view or a stale or dropped tracker link
             (``no_measurement``), a refused move (``unreachable``), a robot pose or measurement
             that is not a finite rigid 4x4 transform (``bad_robot_pose``, ``bad_measurement``),
-            a command that is not one (``bad_command``), a supervisor refusal (``safety_stop``)
-            or a failed robot link (``robot_error``) each end the run with its stop reason and a
+            a command that is not one (``bad_command``), a supervisor refusal (``safety_stop``),
+            a motion check (``tracking_frozen``, ``robot_did_not_follow``, ``tool_moved``,
+            ``uncommanded_motion``), a refining strategy's model error (``model_mismatch``) or
+            a failed robot link (``robot_error``) each end the run with its stop reason and a
             message; nothing is sent after it.
 
         Raises
@@ -210,6 +225,8 @@ class TargetingLoop:
             If ``T_tracker_target`` is not a finite rigid 4x4 transform.
         """
         target = checks.check_pose(T_tracker_target, checks.TARGET)
+        if supervisor is not None:
+            supervisor.use_calibration(self.X_est)
         corrector: Corrector | None = None
         if not self.strategy.is_plain_paper:
             corrector = self.strategy.corrector(self.X_est[None])
@@ -217,6 +234,7 @@ class TargetingLoop:
         retreats = self.strategy.backtrack
         seen_at: NDArray[np.float64] | None = None  # the pose at which the tool was last seen
         last_C: NDArray[np.float64] | None = None  # the move sent from there
+        last_sent: NDArray[np.float64] | None = None  # the last command the robot settled at
         last_mm, last_deg = np.nan, np.nan
         initial_mm = np.nan
         moves = 0
@@ -242,6 +260,17 @@ class TargetingLoop:
             base.update(fields)
             return stop(IterationRecord(moves, decision=decision, message=message, **base))
 
+        def read_pose() -> NDArray[np.float64] | LoopResult:
+            """The robot's pose, checked; or the result that ends the run."""
+            try:
+                B_read = robot.pose()
+            except RobotError as exc:
+                return early(Decision.ROBOT_ERROR, f"robot pose: {exc}")
+            try:
+                return checks.check_pose(B_read, checks.ROBOT_POSE)
+            except NotRigidError as exc:
+                return early(Decision.BAD_ROBOT_POSE, str(exc), T_base_tcp=checks.as_read(B_read))
+
         def send(
             B: NDArray[np.float64],
             B_next: Any,
@@ -252,6 +281,7 @@ class TargetingLoop:
             """Check one command and send it: its record once sent, a result that ends the
             run, or ``None`` when the robot refused it as unreachable and ``retry`` allows
             another, shorter one (the arm has not moved)."""
+            nonlocal last_sent
             try:
                 B_next = checks.check_pose(B_next, checks.COMMAND)
             except NotRigidError as exc:
@@ -268,6 +298,15 @@ class TargetingLoop:
                     return early(
                         Decision.SAFETY_STOP, f"not sent: {exc}", T_base_tcp_next=B_next, **fields
                     )
+            if dry_run:
+                return early(
+                    Decision.DRY_RUN,
+                    "the first command was computed and checked"
+                    + (" by the supervisor" if supervisor is not None else "")
+                    + "; not sent",
+                    T_base_tcp_next=B_next,
+                    **fields,
+                )
             record = IterationRecord(
                 moves, decision=Decision.MOVE, T_base_tcp_next=B_next, message=message, **fields
             )
@@ -281,21 +320,40 @@ class TargetingLoop:
                 return early(Decision.UNREACHABLE, str(exc), T_base_tcp_next=B_next, **fields)
             except RobotError as exc:
                 return early(Decision.ROBOT_ERROR, f"move: {exc}", T_base_tcp_next=B_next, **fields)
+            last_sent = B_next
             return record
 
-        while True:
-            try:
-                B_read = robot.pose()
-            except RobotError as exc:
-                return early(Decision.ROBOT_ERROR, f"robot pose: {exc}")
-            try:
-                B = checks.check_pose(B_read, checks.ROBOT_POSE)
-            except NotRigidError as exc:
-                return early(Decision.BAD_ROBOT_POSE, str(exc), T_base_tcp=checks.as_read(B_read))
+        def measure(B: NDArray[np.float64]) -> tuple[Measurement | None, Any] | LoopResult:
+            """A measurement and its checked pose (``None, None``: not measured)."""
             try:
                 meas = _measure(tracker)
             except NoMeasurement as exc:
                 return early(Decision.NO_MEASUREMENT, f"tracking lost: {exc}", T_base_tcp=B)
+            if meas is None:
+                return None, None
+            try:
+                return meas, checks.check_pose(meas.T_tracker_tool, checks.MEASUREMENT)
+            except NotRigidError as exc:
+                return early(
+                    Decision.BAD_MEASUREMENT,
+                    str(exc),
+                    T_base_tcp=B,
+                    T_tracker_tool=checks.as_read(meas.T_tracker_tool),
+                )
+
+        while True:
+            B = read_pose()
+            if isinstance(B, LoopResult):
+                return B
+            if supervisor is not None and last_sent is not None:
+                try:
+                    supervisor.check_followed(last_sent, B, moves)
+                except MotionStop as exc:
+                    return early(exc.decision, str(exc), T_base_tcp=B)
+            got = measure(B)
+            if isinstance(got, LoopResult):
+                return got
+            meas, M = got
             if meas is None and retreats > 0 and seen_at is not None and last_C is not None:
                 # lost from view by the last move: that move again from where the tool was
                 # seen, half as long (backtracking; a move of its own)
@@ -319,31 +377,35 @@ class TargetingLoop:
                     "no valid tool measurement (out of view or volume)",
                     T_base_tcp=B,
                 )
-            M_read = meas.T_tracker_tool
-            try:
-                M = checks.check_pose(M_read, checks.MEASUREMENT)
-            except NotRigidError as exc:
-                return early(
-                    Decision.BAD_MEASUREMENT,
-                    str(exc),
-                    T_base_tcp=B,
-                    T_tracker_tool=checks.as_read(M_read),
-                )
+            if supervisor is not None:
+                checked = self._supervise(supervisor, read_pose, measure, B, meas, M, moves)
+                if isinstance(checked, LoopResult):
+                    return checked
+                failed, message, meas, M = checked
+                if failed is not None:
+                    fields = {"T_base_tcp": B, "T_tracker_tool": M, "measurement": meas}
+                    return early(failed, message, **fields)
             with np.errstate(over="ignore", invalid="ignore"):  # a runaway residual: diverged
                 R = law.residual(M, target)
                 last_mm = float(tf.translation_norm(R))
                 last_rad = float(tf.rotation_angle(R))
             last_deg = float(np.degrees(last_rad))
-            if moves == 0:
-                initial_mm = last_mm
             seen: dict[str, Any] = {"T_base_tcp": B, "T_tracker_tool": M, "residual": R}
             seen |= {"residual_mm": last_mm, "residual_deg": last_deg, "measurement": meas}
-            if supervisor is not None:
-                try:
-                    supervisor.check_measurement(meas, moves)
-                except SafetyStop as exc:
-                    return early(Decision.SAFETY_STOP, str(exc), **seen)
+            if moves == 0:
+                initial_mm = last_mm
+                if supervisor is not None:
+                    try:
+                        supervisor.check_start(last_mm, last_deg, moves)
+                    except SafetyStop as exc:
+                        return early(Decision.SAFETY_STOP, f"not started: {exc}", **seen)
             decision = Decision(int(self.rule.decide(last_mm, last_rad, initial_mm, moves)))
+            if decision is Decision.CONVERGED and supervisor is not None:
+                confirmed = self._confirm(supervisor, read_pose, measure, B, meas, M, moves)
+                if confirmed is not None:
+                    if isinstance(confirmed, LoopResult):
+                        return confirmed
+                    return early(confirmed[0], confirmed[1], **seen)
             if decision is not Decision.MOVE:
                 return stop(IterationRecord(moves, decision=decision, **seen))
             if supervisor is not None:
@@ -356,6 +418,10 @@ class TargetingLoop:
                     C = law.correction(self.X_est, R, self.gain)
                 else:
                     C = corrector.correct(np.zeros(1, np.intp), B[None], M[None], R[None], moves)[0]
+            if corrector is not None and corrector.model_error[0]:
+                return early(Decision.MODEL_MISMATCH, corrector.model_error_message(0), **seen)
+            if supervisor is not None and self.strategy.step.bounded and np.all(np.isfinite(C)):
+                C = supervisor.shorten_into_travel(B, C)  # shortened, as the step limit does
             tries = self.strategy.backtrack
             for attempt in range(tries + 1):  # a refused move is retried shorter (backtrack)
                 with np.errstate(over="ignore", invalid="ignore"):
@@ -370,6 +436,108 @@ class TargetingLoop:
             seen_at, last_C = B, C_try
             records.append(record)
             moves += 1
+
+    @staticmethod
+    def _still_and_sharp(
+        supervisor: Supervisor,
+        read_pose: Callable[[], NDArray[np.float64] | LoopResult],
+        B: NDArray[np.float64],
+        meas: Measurement,
+        moves: int,
+    ) -> LoopResult | tuple[Decision, str] | None:
+        """After a measurement taken at ``B``: the robot's pose read again must be ``B`` (no
+        motion while no command was in flight) and the frames averaged must be sharp (the
+        tracking-quality gate). ``None`` when both hold, else the result or the stop."""
+        B_after = read_pose()
+        if isinstance(B_after, LoopResult):
+            return B_after
+        try:
+            supervisor.check_still(B, B_after, moves)
+            supervisor.check_measurement(meas, moves)
+        except MotionStop as exc:
+            return exc.decision, str(exc)
+        except SafetyStop as exc:
+            return Decision.SAFETY_STOP, str(exc)
+        return None
+
+    @staticmethod
+    def _confirm(
+        supervisor: Supervisor,
+        read_pose: Callable[[], NDArray[np.float64] | LoopResult],
+        measure: Callable[[NDArray[np.float64]], tuple[Measurement | None, Any] | LoopResult],
+        B: NDArray[np.float64],
+        meas: Measurement,
+        M: NDArray[np.float64],
+        moves: int,
+    ) -> LoopResult | tuple[Decision, str] | None:
+        """A converged measurement confirmed by a second one at the same pose (``None``), or
+        why not: the result that ends the run, or ``(decision, message)``. When the second
+        does not repeat the first, a third decides: it must repeat the first."""
+        failed: MotionStop | None = None
+        for _ in range(2):
+            again = measure(B)
+            if isinstance(again, LoopResult):
+                return again
+            meas2, M2 = again
+            if meas2 is None:
+                return Decision.NO_MEASUREMENT, "not confirmed: the tool was not seen again"
+            still = TargetingLoop._still_and_sharp(supervisor, read_pose, B, meas2, moves)
+            if still is not None:
+                return still
+            try:
+                supervisor.confirm_at_rest(B, M, meas, M2, meas2, moves)
+            except MotionStop as exc:
+                if failed is not None:
+                    return exc.decision, str(exc)
+                failed = exc
+                continue
+            if failed is not None:
+                supervisor.note(
+                    "outlier",
+                    "the confirming measurement did not repeat the converged one, a third did: "
+                    "the second is discarded as an outlier",
+                    moves,
+                )
+            return None
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    @staticmethod
+    def _supervise(
+        supervisor: Supervisor,
+        read_pose: Callable[[], NDArray[np.float64] | LoopResult],
+        measure: Callable[[NDArray[np.float64]], tuple[Measurement | None, Any] | LoopResult],
+        B: NDArray[np.float64],
+        meas: Measurement,
+        M: NDArray[np.float64],
+        moves: int,
+    ) -> LoopResult | tuple[Decision | None, str, Measurement, NDArray[np.float64]]:
+        """The supervisor's checks of one measurement taken at ``B``: the arm still while it was
+        measured, the tracking quality, and the motion seen; one re-measurement when the motion
+        check fails. Returns the result that ends the run, or ``(decision, message,
+        measurement, pose)``: ``decision`` is ``None`` for the measurement accepted (possibly
+        the second), else the stop reason of the failed check."""
+        first: tuple[NDArray[np.float64], Measurement] | None = None
+        for _ in range(2):
+            still = TargetingLoop._still_and_sharp(supervisor, read_pose, B, meas, moves)
+            if isinstance(still, LoopResult):
+                return still
+            if still is not None:
+                return still[0], still[1], meas, M
+            try:
+                supervisor.observe_motion(B, M, meas, moves, first=first)
+            except MotionStop as exc:
+                if first is not None:
+                    return exc.decision, str(exc), meas, M
+                again = measure(B)  # once more: one bad frame does not end a run
+                if isinstance(again, LoopResult):
+                    return again
+                if again[0] is None:
+                    return exc.decision, str(exc), meas, M
+                first = (M, meas)
+                meas, M = again[0], again[1]
+                continue
+            return None, "", meas, M
+        raise AssertionError("unreachable")  # pragma: no cover
 
 
 def _measure(tracker: Tracker) -> Measurement | None:
@@ -390,6 +558,7 @@ def _joints(robot: Robot) -> Array | None:
     if not callable(joints):
         return None
     try:
-        return np.asarray(joints(), dtype=np.float64)
+        q = joints()
+        return None if q is None else np.asarray(q, dtype=np.float64)
     except (RobotError, TypeError, ValueError):
         return None

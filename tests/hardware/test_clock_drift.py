@@ -1,0 +1,45 @@
+"""Tracker and robot clocks drifting apart (docs/safety.md): trackloop never compares the two
+clocks. A measurement is made of frames that arrive after the call (after the robot reported
+its move settled); a frame is new when its tracker timestamp differs from the last one, so a
+tracker clock that is hours off, runs at another rate or steps back changes nothing."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from test_tracker_link import PERIOD, TOOL, FakePlus, tracker
+
+from trackloop.geometry import transforms as tf
+
+
+def _numbered(n: int) -> dict[str, tuple[np.ndarray, str]]:
+    """Frame ``n`` carries its own number in the tool's x translation (1 µm per frame)."""
+    return {"ToolToTracker": (TOOL @ tf.make_pose(np.eye(3), [n * 1e-3, 0.0, 0.0]), "OK")}
+
+
+@pytest.mark.parametrize(
+    "clock",
+    [
+        lambda n: 3600.0 + n * PERIOD,  # an hour ahead of the epoch the host uses
+        lambda n: 1_700_000_000.0 + n * PERIOD * 3.7,  # a tracker clock 3.7x too fast
+        lambda n: 1_700_000_000.0 - n * PERIOD,  # running backwards
+    ],
+    ids=["hour-off", "fast", "backwards"],
+)
+def test_a_measurement_uses_only_frames_that_arrive_after_the_call(clock) -> None:
+    with FakePlus(_numbered, max_s=6.0) as plus:
+        plus.stamp = clock
+        with tracker(plus.port, frames=5) as tr:
+            for _ in range(4):
+                assert tr.measure() is not None
+                time.sleep(0.1)  # frames pile up in the socket, as during a move
+                with plus.lock:
+                    sent_before = max(plus.frames)  # the newest frame sent before the call
+                m = tr.measure()
+                assert m is not None and m.frames == 5
+                # the mean of five consecutive new frames: all after the call
+                local = tf.compose(tf.inverse(TOOL), m.T_tracker_tool)
+                first = local[0, 3] / 1e-3 - 2.0
+                assert first > sent_before - 1.0, (first, sent_before)
