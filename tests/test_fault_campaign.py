@@ -22,7 +22,7 @@ from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, rule
 
-from twin_faults import (
+from trackloop.testing.faults import (
     ROBOT_FAULTS,
     TRACKER_FAULTS,
     Scripted,

@@ -3,7 +3,8 @@ run is detected, stopped with its own reason and exit code, and logged (docs/saf
 
 The twin here is the virtual lab's (the LWR 4+ with the paper's kinematic errors, the Optotrak's
 marker noise), behind the same Robot / Tracker protocols as the OpenIGTLink links; the faults
-are played by ``twin_faults``. The same scenarios over the wire are in test_target_e2e.py."""
+are played by ``trackloop.testing.faults``. The same scenarios over the wire are in
+test_target_e2e.py."""
 
 from __future__ import annotations
 
@@ -19,8 +20,7 @@ from trackloop.runner import OUTCOMES, Outcome, TargetConfig
 from trackloop.sessionlog import read_session
 from trackloop.targeting import Decision
 from trackloop.targeting.protocols import Measurement
-
-from twin_faults import Scripted, TwinArm, TwinTracker, log_lines, log_path, run, setup
+from trackloop.testing.faults import Scripted, TwinArm, TwinTracker, log_lines, log_path, run, setup
 
 STRATEGIES = ("paper", "adaptive", "refine")
 
@@ -162,9 +162,8 @@ def test_a_robot_without_joints_and_a_kinematic_model_says_what_to_do(tmp_path: 
     s = setup(tmp_path)
     cfg = s.config("nojoints")
     arm = NoJoints(s.scene, lambda _k: "")
-    from trackloop.runner import run_target
 
-    from twin_faults import TwinTracker
+    from trackloop.runner import run_target
 
     tracker = TwinTracker(s.scene, arm, lambda _k: "", np.random.default_rng(0))
     res = run_target(cfg, open_tracker=lambda _c, _e: tracker, open_robot=lambda _c, _e: arm)
@@ -186,9 +185,8 @@ def test_the_end_line_is_the_last_line(tmp_path: Path) -> None:
     """Today a `closed` event of the robot link follows `end`."""
     s = setup(tmp_path)
     cfg = s.config("end")
-    from trackloop.runner import run_target
 
-    from twin_faults import TwinTracker
+    from trackloop.runner import run_target
 
     arm = TwinArm(s.scene, lambda _k: "")
     tracker = TwinTracker(s.scene, arm, lambda _k: "", np.random.default_rng(0), 30)

@@ -87,10 +87,29 @@ def test_bad_thread_lists_are_refused_naming_the_option(bad, capsys):
 
 
 def test_bench_times_a_monte_carlo_study_in_its_own_process(capsys):
-    code = main(["bench", "--json", "--baseline-trials", "5", "--repeat", "1",
-                 "--twin-repetitions", "1", "--twin-baseline-trials", "0", "--lab-repetitions", "0",
-                 "--calibration-samples", "0", "--wire-iterations", "0", "--no-compiled",
-                 "--study-trials", "1000"])
+    code = main(
+        [
+            "bench",
+            "--json",
+            "--baseline-trials",
+            "5",
+            "--repeat",
+            "1",
+            "--twin-repetitions",
+            "1",
+            "--twin-baseline-trials",
+            "0",
+            "--lab-repetitions",
+            "0",
+            "--calibration-samples",
+            "0",
+            "--wire-iterations",
+            "0",
+            "--no-compiled",
+            "--study-trials",
+            "1000",
+        ]
+    )
     out = json.loads(capsys.readouterr().out)
     assert code == 0
     s = out["study"]
@@ -132,9 +151,26 @@ def test_no_compiled_times_the_pure_crc_alone(capsys):
     assert "tracker link" not in out
 
 
-@pytest.mark.parametrize(
-    ("option", "value"), [("--crc-kb", "65537"), ("--stream-seconds", "61")]
-)
+@pytest.mark.parametrize(("option", "value"), [("--crc-kb", "65537"), ("--stream-seconds", "61")])
 def test_crc_and_stream_sizes_are_capped(option, value, capsys):
     assert main(["bench", option, value]) == 2
     assert f"{option} {value}:" in capsys.readouterr().err
+
+
+def test_hazards_reports_every_hostile_scenario_and_the_campaign(capsys):
+    code, out, err = run_cli(
+        ["bench", "--json", *SMALL, "--no-compiled", "--hazards", "20"], capsys
+    )
+    assert code == 0, err
+    h = json.loads(out)["hazards"]
+    for row in h["frozen_tracker"].values():
+        assert row["stops"] == {"tracking_frozen": row["runs"]}
+        assert row["moves_after_freeze_max"] <= 1 and row["walk_after_freeze_mm_max"] <= 5.0
+    for key in ("target_100_mm_away", "target_900_mm_away"):
+        assert all(r == {"exit_code": 5, "commands_sent": 0} for r in h[key].values())
+    assert h["refine_at_120_deg"]["reached"] == h["refine_at_120_deg"]["runs"]
+    assert h["absurd_settings"]["refused"] == h["absurd_settings"]["tried"] == 5
+    assert h["campaign"]["sequences"] == 20 and h["campaign"]["commands_checked"] > 0
+    code, out, err = run_cli(["bench", *SMALL, "--no-compiled", "--hazards", "3"], capsys)
+    assert code == 0 and "hazards, fault campaign: 3 sequences" in out
+    assert "hazards, frozen tracker (refine, 10 runs): tracking_frozen 10" in out

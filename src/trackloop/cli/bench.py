@@ -21,6 +21,7 @@ MAX_CRC_KIB = 65_536
 PYTHON_CRC_MB_S = 7
 MAX_STREAM_SECONDS = 60
 MAX_STUDY_TRIALS = 10_000_000
+MAX_HAZARD_SEQUENCES = 100_000
 
 #: Documented caps (docs/study-config.md) and the rough speeds (one core) of their estimates.
 MAX_BASELINE_TRIALS = 10_000
@@ -67,8 +68,7 @@ def register(sub: Any) -> None:
         type=_args.count,
         default=3,
         metavar="N",
-        help=f"engine runs (and CRC runs), 1 to {MAX_REPEAT}; the median is reported "
-        "(default 3)",
+        help=f"engine runs (and CRC runs), 1 to {MAX_REPEAT}; the median is reported (default 3)",
     )
     p.add_argument(
         "--seed", type=_args.count, default=0, metavar="N", help="seed of the samples (default 0)"
@@ -154,6 +154,16 @@ def register(sub: Any) -> None:
         "1000000 is the issue's 10^6-trial figure, about 2 minutes)",
     )
     p.add_argument(
+        "--hazards",
+        type=_args.count,
+        default=0,
+        metavar="N",
+        help="run the safety issue's hostile scenarios on the twin in process (a frozen "
+        "tracker, a far target, a far calibration, absurd settings) and a fault campaign of N "
+        f"random fault sequences, at most {MAX_HAZARD_SEQUENCES:,} (default 0: skipped; "
+        "docs/safety.md)",
+    )
+    p.add_argument(
         "--study-workers",
         type=_args.count,
         default=1,
@@ -237,6 +247,12 @@ def check_args(args: argparse.Namespace) -> None:
         MAX_STREAM_SECONDS,
         f"a {args.stream_seconds} s stream",
     )
+    _args.check_cap(
+        "--hazards",
+        args.hazards,
+        MAX_HAZARD_SEQUENCES,
+        f"{args.hazards:,} fault sequences ({about(args.hazards / 17)} at ~17 sequences/s)",
+    )
     n = args.study_trials
     _args.check_cap(
         "--study-trials",
@@ -319,6 +335,12 @@ def run(args: argparse.Namespace) -> int:
 
         note(f"tracker link on an IMAGE + TRANSFORM stream, {args.stream_seconds} s")
         stream = bench_tracker_stream(float(args.stream_seconds), compiled=compiled)
+    hazards = None
+    if args.hazards > 0:
+        from trackloop.testing.hazards import hazard_table
+
+        note(f"hazards: the hostile scenarios and {args.hazards:,} fault sequences")
+        hazards = hazard_table(args.hazards)
     if args.json:
         keys = ("trials", "engine_s", "baseline_trials", "baseline_s", "speedup")
         out: dict[str, Any] = {k: res[k] for k in keys}
@@ -336,6 +358,8 @@ def run(args: argparse.Namespace) -> int:
             out["tracker_stream"] = stream
         if study is not None:
             out["study"] = study
+        if hazards is not None:
+            out["hazards"] = hazards
         if kern is not None:
             out["kernels"] = kern
         reasons: dict[str, str] = {}
@@ -413,8 +437,7 @@ def run(args: argparse.Namespace) -> int:
             else "compiled left out, "
         )
         same = (
-            f" ({_args.num(crc['ratio'], '.0f')}x), same value: "
-            f"{'yes' if crc['equal'] else 'NO'}"
+            f" ({_args.num(crc['ratio'], '.0f')}x), same value: {'yes' if crc['equal'] else 'NO'}"
             if crc["equal"] is not None
             else ""
         )
@@ -446,8 +469,42 @@ def run(args: argparse.Namespace) -> int:
                 else ""
             )
         )
+    if hazards is not None:
+        _print_hazards(hazards)
     print(f"elapsed {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def _print_hazards(h: dict[str, Any]) -> None:
+    for name, row in h["frozen_tracker"].items():
+        stops = ", ".join(f"{k} {v}" for k, v in row["stops"].items())
+        print(
+            f"  hazards, frozen tracker ({name}, {row['runs']} runs): {stops}; at most "
+            f"{row['moves_after_freeze_max']} move(s) and {row['walk_after_freeze_mm_max']:.2f} "
+            "mm after the freeze"
+        )
+    for key in ("target_100_mm_away", "target_900_mm_away"):
+        rows = h[key]
+        said = ", ".join(
+            f"{k} exit {r['exit_code']} ({r['commands_sent']} sent)" for k, r in rows.items()
+        )
+        print(f"  hazards, {key.replace('_', ' ')}: {said}")
+    r = h["refine_at_120_deg"]
+    print(
+        f"  hazards, refine at 120 deg: {r['reached']} of {r['runs']} reached, moves median "
+        f"{r['moves_median']:g}, max {r['moves_max']}; farthest command "
+        f"{r['farthest_command_from_start_mm']:.1f} mm from the start"
+    )
+    a = h["absurd_settings"]
+    print(f"  hazards, absurd settings: {a['refused']} of {a['tried']} refused")
+    c = h.get("campaign")
+    if c is not None:
+        faults = ", ".join(f"{k} {v}" for k, v in c["faults_played"].items())
+        stops = ", ".join(f"{k} {v}" for k, v in c["stops"].items())
+        print(
+            f"  hazards, fault campaign: {c['sequences']:,} sequences, {c['commands_checked']:,}"
+            f" commands checked, every invariant held; faults {faults}; stops {stops}"
+        )
 
 
 def _threads(t: str) -> str:

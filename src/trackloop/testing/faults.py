@@ -153,6 +153,7 @@ class TwinTracker:
         self.frozen = False
         self.offset = np.eye(4)  # a swapped marker or a slipped tool, from now on
         self.played: list[tuple[int, str]] = []
+        self.true_at_fault: list[np.ndarray] = []  # the true TCP pose when each fault played
         self.reads = 0
 
     def measure_target(self) -> Measurement:
@@ -163,6 +164,7 @@ class TwinTracker:
         fault = self.faults("tracker")
         if fault:
             self.played.append((len(self.arm.sent), fault))
+            self.true_at_fault.append(self.arm.twin.true_pose())
         self.arm.intrude_now()
         if fault == "stale":
             raise NoMeasurement("no new frame of ToolToTracker within 0.5 s")
