@@ -6,6 +6,7 @@ Every socket is a socketpair; every sender thread ends with its data, every read
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import threading
 import time
@@ -198,11 +199,44 @@ def test_a_skipped_body_that_stalls_or_is_cut_says_how_far_it_got():
 
 
 def test_a_body_over_the_limit_is_refused_before_it_is_read_even_when_skipped():
+    """Skipped bodies have a limit of their own (``max_skipped_body_size``, 256 MiB by
+    default): a header announcing more is refused before anything of its body is read."""
     big = encode_message("IMAGE", "Probe", bytes(2 << 20), 1.0)
     stream, peer = pair()
     stream.decode_if = transforms_only
+    stream.max_skipped_body_size = 1 << 20
     with stream, peer:
         peer.sendall(big[: HEADER_SIZE + 10])
         with pytest.raises(IgtlError) as info:
             stream.read_message(1.0)
         assert info.value.reason == "body_size" and "refused before reading it" in str(info.value)
+
+
+def test_a_skipped_body_may_be_larger_than_the_limit_of_decoded_ones() -> None:
+    """A 1024x768 RGB-sized (2.4 MB) IMAGE from PLUS passes through a link that skips it; the
+    same body is refused before it is read by a stream that would decode (hold) it."""
+    big = encode_message("IMAGE", "Video", bytes(2_400_000), 2.0)
+    tail = encode_transform("Tool", pose(7), 2.1)
+    for decode_if, ok in ((transforms_only, True), (None, False)):
+        stream, peer = pair(message_timeout_s=5.0)
+        stream.decode_if = decode_if
+        def send(data: bytes = big + tail, sock: socket.socket = peer) -> None:
+            with contextlib.suppress(OSError):  # the refusing stream closes before the end
+                sock.sendall(data)
+
+        sender = threading.Thread(target=send, daemon=True)
+        sender.start()
+        try:
+            if ok:
+                first = stream.read_message(5.0)
+                assert first is not None and isinstance(first.content, Skipped)
+                second = stream.read_message(5.0)
+                assert second is not None and isinstance(second.content, Transform)
+            else:
+                with pytest.raises(IgtlError) as exc:
+                    stream.read_message(5.0)
+                assert exc.value.reason == "body_size" and "over the limit" in str(exc.value)
+        finally:
+            stream.close()
+            peer.close()
+            sender.join(5.0)

@@ -74,6 +74,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+#: Largest body of a message skipped unread (CRC-checked, never held), bytes.
+DEFAULT_MAX_SKIPPED_BODY_SIZE: Final[int] = 256 << 20
 #: Time a message may take to arrive whole once its first byte is in, seconds.
 DEFAULT_MESSAGE_TIMEOUT_S: Final[float] = 1.0
 _RECV_SIZE = 65536
@@ -146,6 +148,9 @@ class IgtlStream:
         it in :meth:`close`).
     max_body_size : int
         Largest body accepted, bytes; a header announcing more is refused before the body is read.
+    max_skipped_body_size : int
+        Largest body of a message that :attr:`decode_if` turns down (default 256 MiB: a
+        1024x768 RGB video frame from PLUS is 2.4 MB); it goes through the CRC and is never held.
     message_timeout_s : float
         Time a message may take to arrive whole once its first byte is in (see the module
         docstring).
@@ -170,9 +175,11 @@ class IgtlStream:
         max_body_size: int = DEFAULT_MAX_BODY_SIZE,
         message_timeout_s: float = DEFAULT_MESSAGE_TIMEOUT_S,
         name: str | None = None,
+        max_skipped_body_size: int = DEFAULT_MAX_SKIPPED_BODY_SIZE,
     ) -> None:
         self._sock = sock
         self.max_body_size = max_body_size
+        self.max_skipped_body_size = max_skipped_body_size
         self.message_timeout_s = _check_timeout(message_timeout_s, "message_timeout_s")
         if name is None:
             try:
@@ -368,16 +375,25 @@ class IgtlStream:
                     raise self._fail(IgtlError(exc.reason, f"{self.name}: {exc}")) from None
             if have < HEADER_SIZE:
                 return None
+            limit = self.max_body_size
+            if self.decode_if is not None:  # a skipped body is never held: a larger limit
+                limit = max(limit, self.max_skipped_body_size)
             try:
-                header = decode_header(bytes(buf[pos : pos + HEADER_SIZE]), self.max_body_size)
+                header = decode_header(bytes(buf[pos : pos + HEADER_SIZE]), limit)
             except IgtlError as exc:
                 raise self._fail(IgtlError(exc.reason, f"{self.name}: {exc}")) from None
+            skipping = self.decode_if is not None and not self.decode_if(header)
+            if not skipping and header.body_size > self.max_body_size:
+                try:  # the message of the limit of decoded bodies
+                    decode_header(bytes(buf[pos : pos + HEADER_SIZE]), self.max_body_size)
+                except IgtlError as exc:
+                    raise self._fail(IgtlError(exc.reason, f"{self.name}: {exc}")) from None
             pos += HEADER_SIZE
             self._pos = pos
             self._header = header
             self._got = 0
             self._crc = 0
-            self._skipping = self.decode_if is not None and not self.decode_if(header)
+            self._skipping = skipping
             size = header.body_size
             if not self._skipping:
                 if self._end - pos >= size:  # all in already: one copy, decoded now
