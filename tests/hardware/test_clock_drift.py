@@ -43,3 +43,20 @@ def test_a_measurement_uses_only_frames_that_arrive_after_the_call(clock) -> Non
                 local = tf.compose(tf.inverse(TOOL), m.T_tracker_tool)
                 first = local[0, 3] / 1e-3 - 2.0
                 assert first > sent_before - 1.0, (first, sent_before)
+
+
+def test_a_backlog_the_link_cannot_read_in_time_is_never_taken_for_new_frames(monkeypatch) -> None:
+    """If what piled up during a move cannot be read within the bounds, the old frames could no
+    longer be told from new ones: the measurement is refused (stale), not made of them."""
+    from trackloop.hardware import tracker_link
+    from trackloop.hardware.tracker_link import TrackerLinkError
+
+    with FakePlus(_numbered, max_s=6.0) as plus, tracker(plus.port, frames=2) as tr:
+        assert tr.measure() is not None
+        monkeypatch.setattr(tracker_link, "_DRAIN_MAX_MESSAGES", 3)
+        time.sleep(0.2)  # ~20 frames pile up, more than the link may read before measuring
+        with pytest.raises(TrackerLinkError) as exc:
+            tr.measure()
+        assert exc.value.reason == "stale" and "piled up" in str(exc.value)
+        monkeypatch.setattr(tracker_link, "_DRAIN_MAX_MESSAGES", 100_000)
+        assert tr.measure() is not None  # with the bound back, the same link measures again

@@ -830,9 +830,19 @@ class IgtlTracker:
 
     def _drain(self) -> None:
         """Read and file what has already arrived (frames from before this call), bounded in
-        time and count, and mark it as old."""
+        time and count, and mark it as old.
+
+        Raises
+        ------
+        TrackerLinkError
+            ``stale``: what piled up could not be read within ``frame_timeout_s`` (or
+            :data:`_DRAIN_MAX_MESSAGES` messages): frames from before the call could no longer
+            be told from new ones, so none is used.
+        """
         self._ensure()
-        until = time.monotonic() + self.config.frame_timeout_s
+        t0 = time.monotonic()
+        until = t0 + self.config.frame_timeout_s
+        emptied = False
         for _ in range(_DRAIN_MAX_MESSAGES):
             stream = self._stream
             assert stream is not None
@@ -842,13 +852,25 @@ class IgtlTracker:
                 self._drop(str(exc))
                 self._ensure()
                 continue
-            if msg is None or time.monotonic() >= until:
-                if msg is not None:
-                    self._file(msg)
+            if msg is None:
+                emptied = True
                 break
             self._file(msg)
+            if time.monotonic() >= until:
+                break
         for name in self._cursor:
             self._cursor[name] = self._seq
+        if not emptied:
+            c = self.config
+            message = (
+                f"the link could not read what piled up before this measurement within "
+                f"{c.frame_timeout_s:g} s (frame_timeout_s; {time.monotonic() - t0:.2f} s, at "
+                f"most {_DRAIN_MAX_MESSAGES:,} messages): frames from before the call could no "
+                "longer be told from new ones, so none is used (the stream is faster than the "
+                "link reads)"
+            )
+            self._event("stale", message)
+            raise TrackerLinkError("stale", message, c.tool)
 
     def _next_new(self, device: str) -> Frame | None:
         """The oldest frame of ``device`` after its cursor, advancing the cursor; or None."""
