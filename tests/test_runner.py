@@ -327,3 +327,89 @@ def test_the_example_config_is_valid_and_within_its_caps() -> None:
     cfg = load_target_config(Path(__file__).parent.parent / "examples" / "target.toml")
     assert cfg.tracker.frames == 50 and cfg.safety.max_travel_mm == 20.0
     assert cfg.kinematics == "lwr4plus"
+
+
+@pytest.mark.parametrize("fail_after", [1, 3, 6])
+def test_a_log_that_cannot_be_written_stops_the_robot_first(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fail_after: int
+) -> None:
+    """A full disk mid-run (today: a traceback mid-move, exit 1, the log ending in half a line):
+    no command after the failed line, exit 7 with one line, the log whole up to there."""
+    import errno
+    import os
+
+    import trackloop.sessionlog as sl
+
+    s = setup(tmp_path, error_deg=10.0)
+    cfg = s.config("full", loop={"tol_mm": 0.01, "max_iterations": 10})
+    real_write = os.write
+    lines = {"n": 0}
+
+    def write(fd: int, data: bytes | memoryview) -> int:
+        if lines["n"] >= fail_after:  # half the line goes in, then the disk is full
+            if len(data) > 8:
+                return real_write(fd, bytes(data)[: len(data) // 2])
+            raise OSError(errno.ENOSPC, "No space left on device")
+        lines["n"] += 1
+        return real_write(fd, data)
+
+    monkeypatch.setattr(sl.os, "write", write)
+    res, arm, _ = run(s, cfg, frames=10)
+    monkeypatch.setattr(sl.os, "write", real_write)
+    assert res.outcome is Outcome.LOG_FAILED and res.outcome.exit_code == 7
+    assert "No space left on device" in res.message and "\n" not in res.message
+    log = read_session(log_path(cfg))  # whole lines only: the half line was undone
+    assert log.truncated_line is None and log.end is None
+    moves_logged = sum(1 for it in log.iterations if it["decision"] == "move")
+    assert len(arm.sent) <= moves_logged  # nothing sent that the log does not show
+
+
+@pytest.mark.parametrize(
+    ("target", "words"),
+    [
+        ({"rotvec_deg": [1e308, 0.0, 0.0], "translation_mm": [0, 0, 0]}, "at most 360 in length"),
+        ({"rotvec_deg": [0, 0, 0], "translation_mm": [1e308, 1e308, 0]}, r"at most 1e\+06"),
+        ({"rotvec_deg": [0, 0, float("nan")], "translation_mm": [0, 0, 0]}, "finite number"),
+    ],
+)
+def test_a_target_pose_beyond_its_caps_connects_nothing(
+    tmp_path: Path, target: dict[str, object], words: str
+) -> None:
+    """Today `rotvec_deg = [1e308, 0, 0]` passes validation, connects, and fails on NaN."""
+    s = setup(tmp_path)
+    with pytest.raises(InputError, match=words):
+        s.config("far", target={"source": "pose", **target})
+
+
+def test_output_paths_are_checked_before_connecting(tmp_path: Path) -> None:
+    """Today `refined_calibration` equal to the log path moves the robot, then says the
+    refined calibration was "not written"."""
+    s = setup(tmp_path)
+    same = TargetConfig.from_mapping(
+        {
+            "calibration": str(s.calibration),
+            "log": str(tmp_path / "one.jsonl"),
+            "refined_calibration": str(tmp_path / "one.jsonl"),
+            "loop": {"strategy": "refine"},
+        },
+        "same",
+        tmp_path,
+    )
+    opened: list[str] = []
+
+    def never(_c: object, _e: object) -> None:
+        opened.append("link")
+        raise AssertionError("connected")
+
+    from trackloop.runner import run_target
+
+    with pytest.raises(InputError, match="is the session log's file"):
+        run_target(same, open_tracker=never, open_robot=never)
+    missing = TargetConfig.from_mapping(
+        {"calibration": str(s.calibration), "log": str(tmp_path / "no" / "dir" / "x.jsonl")},
+        "missing",
+        tmp_path,
+    )
+    with pytest.raises(InputError, match="does not exist"):
+        run_target(missing, open_tracker=never, open_robot=never)
+    assert opened == [] and not (tmp_path / "one.jsonl").exists()

@@ -113,3 +113,131 @@ def test_kill_9_mid_session_leaves_every_completed_line_readable(tmp_path):
         assert (s.truncated_line is not None) == (not raw.endswith(b"\n"))
         if s.truncated_line is not None:
             json.loads(raw.split(b"\n")[-2])  # the line before the truncated one is whole
+
+
+def _chained(lines: list[dict]) -> bytes:
+    """Lines as SessionLog writes them (with their chain), without the fsyncs."""
+    from trackloop.sessionlog import chain_of
+
+    out, chain = [], ""
+    for doc in lines:
+        body = json.dumps(doc, separators=(",", ":"))[:-1].encode()
+        chain = chain_of(chain, body)
+        out.append(body + f',"chain":"{chain}"}}\n'.encode())
+    return b"".join(out)
+
+
+def test_one_changed_digit_is_named_and_the_lines_before_are_shown(tmp_path, capsys):
+    """Today a log with one changed digit replays as a 3.98e15 mm residual without a word."""
+    log = tmp_path / "s.jsonl"
+    _write_session(log)
+    lines = log.read_bytes().split(b"\n")
+    k = next(i for i, raw in enumerate(lines) if b'"residual_mm":' in raw and i > 1)
+    lines[k] = lines[k].replace(b'"residual_mm":', b'"residual_mm":3976', 1)  # a digit more
+    log.write_bytes(b"\n".join(lines))
+    with pytest.raises(InputError, match=f"line {k + 1}: fails its integrity check"):
+        read_session(log)
+    assert main(["replay", str(log), "--no-plot"]) == 2
+    out, err = capsys.readouterr()
+    assert f"line {k + 1}: fails its integrity check" in err and len(err.strip().splitlines()) == 1
+    assert f"the {k} lines before it are shown above" in err
+    assert out.count("\n") >= k and "3976" not in out
+
+
+@pytest.mark.parametrize(
+    ("bad", "what"),
+    [
+        (b"[" * 100_000 + b"]" * 100_000, "not a session-log line"),  # RecursionError today
+        (b"not json at all", "not a session-log line"),
+    ],
+)
+def test_garbage_lines_are_named_not_a_traceback(tmp_path, capsys, bad, what):
+    log = tmp_path / "s.jsonl"
+    _write_session(log)
+    lines = log.read_bytes().split(b"\n")
+    lines[2] = bad
+    log.write_bytes(b"\n".join(lines))
+    assert main(["replay", str(log), "--no-plot"]) == 2
+    err = capsys.readouterr().err
+    assert f"line 3: {what}" in err and "Traceback" not in err
+
+
+def test_odd_values_in_a_chained_line_are_shown_not_a_traceback(tmp_path, capsys):
+    """A line the chain vouches for may still hold what trackloop never writes
+    (``"residual_mm": "abc"``, written by another tool): shown as it is, left out of the plot."""
+    head = {"kind": "session", "t_wall": 0.0, "format": "trackloop-session", "version": 2}
+    odd = {"kind": "iteration", "t_wall": 1.0, "moves": "x", "decision": "move"}
+    odd |= {"residual_mm": "abc", "residual_deg": [1, 2], "message": {"a": 1}}
+    end = {"kind": "end", "t_wall": 2.0, "outcome": "reached", "exit_code": 0}
+    end |= {"iterations": None, "final_mm": "z", "final_deg": None, "message": "x\ny"}
+    log = tmp_path / "odd.jsonl"
+    log.write_bytes(_chained([head, odd, end]))
+    assert main(["replay", str(log), "--png", str(tmp_path / "odd.png")]) == 0
+    out = capsys.readouterr().out
+    assert "outcome: reached" in out and (tmp_path / "odd.png").stat().st_size > 1000
+
+
+def test_replay_refuses_a_figure_in_a_missing_folder_before_reading(tmp_path, capsys):
+    log = tmp_path / "s.jsonl"
+    _write_session(log)
+    assert main(["replay", str(log), "--png", str(tmp_path / "no" / "such" / "x.png")]) == 2
+    err = capsys.readouterr().err
+    assert "does not exist" in err and "Traceback" not in err and len(err.splitlines()) == 1
+
+
+def test_a_version_1_log_still_replays_without_a_chain(tmp_path, capsys):
+    head = {"kind": "session", "t_wall": 0.0, "format": "trackloop-session", "version": 1}
+    it = {"kind": "iteration", "t_wall": 1.0, "moves": 0, "decision": "converged"}
+    it |= {"residual_mm": 0.1, "residual_deg": 0.01, "message": ""}
+    log = tmp_path / "v1.jsonl"
+    log.write_text("\n".join(json.dumps(d) for d in (head, it)) + "\n", encoding="utf-8")
+    assert read_session(log).verified is False
+    assert main(["replay", str(log), "--no-plot"]) == 0
+    assert "no integrity chain" in capsys.readouterr().out
+
+
+# the peak resident memory of this process since its exec (VmHWM; ru_maxrss would carry the
+# forking parent's over)
+_BIG_REPLAY = """
+import re, sys
+from trackloop.cli import main
+code = main(["replay", sys.argv[1], "--no-plot"])
+hwm = re.search(r"VmHWM:\\s+(\\d+) kB", open("/proc/self/status").read()).group(1)
+print("peak_mb", int(hwm) / 1024, file=sys.stderr)
+sys.exit(code)
+"""
+
+
+def _replay_peak_mb(log: Path) -> tuple[float, str]:
+    proc = subprocess.run(
+        [sys.executable, "-c", _BIG_REPLAY, str(log)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return float(proc.stderr.split("peak_mb")[-1]), proc.stdout
+
+
+def test_a_large_log_is_streamed_not_held(tmp_path):
+    """A 39 MB log (today a 200 MB one took > 300 s and 2.8 GB; this one 22 s and 130 MB more
+    than a small one): replayed line by line, the memory bounded by the figure's numbers, not by
+    the log."""
+    head = {"kind": "session", "t_wall": 0.0, "format": "trackloop-session", "version": 2}
+    T = [[1.0, 0.0, 0.0, 1.5], [0.0, 1.0, 0.0, 2.5], [0.0, 0.0, 1.0, 3.5], [0.0, 0.0, 0.0, 1.0]]
+    row = {"kind": "iteration", "t_wall": 1.0, "decision": "move", "residual_deg": 0.1}
+    row |= {"T_base_tcp": T, "T_tracker_tool": T, "command": T, "message": "x" * 1200}
+
+    def log_of(n: int, name: str) -> Path:
+        docs = [head] + [{**row, "moves": k, "residual_mm": 1.0 / (k + 1)} for k in range(n)]
+        log = tmp_path / name
+        log.write_bytes(_chained(docs))
+        return log
+
+    small, _ = _replay_peak_mb(log_of(10, "small.jsonl"))
+    big_log = log_of(24_000, "big.jsonl")
+    assert big_log.stat().st_size > 35e6
+    big, out = _replay_peak_mb(big_log)
+    assert big - small < 60, f"replay held the log: {big - small:.0f} MB more than a small one"
+    assert out.count("\n") > 24_000

@@ -298,3 +298,30 @@ def test_ctrl_c_mid_move_stops_the_arm_and_ends_the_log(tmp_path: Path) -> None:
     whats = [e["what"] for e in s.events]
     assert "stop_sent" in whats
     assert sum(1 for e in s.events if e["what"] == "sent") == 1  # nothing after the first move
+
+
+def test_a_full_disk_stops_the_run_with_its_own_exit_code(tmp_path: Path) -> None:
+    """`ulimit -f`: the session log cannot grow past a few lines. The run stops before it sends
+    anything the log does not show, exits 7 with one line, and the log reads back whole."""
+    lab = start_lab(tmp_path, move_s=0.05)
+    try:
+        cfg = target_config(lab, name="full.toml")
+        cfg.write_text(cfg.read_text() + "[loop]\ntol_mm = 1e-6\n", encoding="utf-8")
+        command = " ".join([*TRACKLOOP, "target", "--config", str(cfg)])
+        proc = subprocess.run(
+            ["bash", "-c", f"ulimit -f 24 && exec {command}"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+    finally:
+        lab.stop()
+    assert proc.returncode == 7, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stdout + proc.stderr
+    assert "STOPPED: session log failed" in proc.stdout
+    s = read_session(tmp_path / "full.toml.jsonl")
+    assert s.truncated_line is None and len(s.iterations) >= 1
+    assert sum(1 for e in s.events if e["what"] == "sent") <= sum(
+        1 for it in s.iterations if it["decision"] == "move"
+    )

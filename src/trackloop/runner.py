@@ -12,6 +12,7 @@ caller gets each line to show through ``on_line``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -25,6 +26,7 @@ from numpy.typing import NDArray
 
 from trackloop.errors import InputError, NoMeasurement, RobotError, TrackloopError
 from trackloop.geometry import transforms as tf
+from trackloop.sessionlog import LogWriteError
 from trackloop.targeting import checks
 from trackloop.targeting.loop import IterationRecord, LoopResult, TargetingLoop
 from trackloop.targeting.stopping import Decision, StopRule
@@ -35,7 +37,7 @@ from trackloop.targeting.supervisor import (
     check_rule,
     check_workspace_reach,
 )
-from trackloop.validate import number, whole
+from trackloop.validate import MAX_ANGLE_DEG, MAX_LENGTH_MM, number, whole
 
 Array = NDArray[np.float64]
 
@@ -50,6 +52,7 @@ class Outcome(Enum):
     NOT_CONVERGED = ("not converged", 4)
     SAFETY = ("stopped by safety", 5)
     ROBOT_ERROR = ("robot error", 6)
+    LOG_FAILED = ("session log failed", 7)
     INTERRUPTED = ("interrupted", 130)
 
     @property
@@ -186,8 +189,8 @@ class TargetConfig:
             missing = [k for k in ("rotvec_deg", "translation_mm") if k not in t]
             if missing:
                 raise InputError(f"{source}: target.{missing[0]}: missing (source = 'pose')")
-            rv = _vec(t["rotvec_deg"], f"{source}: target.rotvec_deg")
-            tr = _vec(t["translation_mm"], f"{source}: target.translation_mm")
+            rv = _vec(t["rotvec_deg"], f"{source}: target.rotvec_deg", MAX_ANGLE_DEG)
+            tr = _vec(t["translation_mm"], f"{source}: target.translation_mm", MAX_LENGTH_MM)
             pose = tf.pose_from_rotvec(np.radians(rv), tr)
         elif "rotvec_deg" in t or "translation_mm" in t:
             raise InputError(
@@ -259,11 +262,21 @@ class TargetConfig:
         return {k: plain(getattr(self, k)) for k in self.__dataclass_fields__}
 
 
-def _vec(value: Any, where: str) -> tuple[float, float, float]:
+def _vec(value: Any, where: str, cap: float) -> tuple[float, float, float]:
+    """Three finite numbers whose length is at most ``cap``."""
     if not isinstance(value, list | tuple) or len(value) != 3:
-        raise InputError(f"{where}: expected three numbers [x, y, z], got {value!r}")
+        raise InputError(f"{where}: expected three numbers [x, y, z], got {_short(value)}")
     a, b, c = (number(x, where) for x in value)
+    if not math.hypot(a, b, c) <= cap:
+        raise InputError(
+            f"{where}: at most {cap:g} in length (a documented cap), got [{a:g}, {b:g}, {c:g}]"
+        )
     return (a, b, c)
+
+
+def _short(value: Any) -> str:
+    r = repr(value)
+    return r if len(r) <= 80 else r[:77] + "..."
 
 
 def load_target_config(path: Path) -> TargetConfig:
@@ -433,6 +446,7 @@ def run_target(
         strategy = replace(strategy, step=step)
     loop = TargetingLoop(X_est, cfg.rule, strategy=strategy)  # checks X* before connecting
     refined_path = None
+    _check_output("log", log_path)
     if cfg.strategy.name == "refine":
         from trackloop.atomic import refuse_overwriting_inputs
 
@@ -445,6 +459,12 @@ def run_target(
             raise InputError(
                 f"refined_calibration: {refined_path} exists; expected a new file name"
             )
+        if refined_path.resolve() == log_path.resolve():
+            raise InputError(
+                f"refined_calibration: {refined_path} is the session log's file; expected "
+                "another file name"
+            )
+        _check_output("refined_calibration", refined_path)
     with SessionLog.create(
         log_path, config={**cfg.to_dict(), "dry_run": dry_run}, calibration=cal_doc
     ) as log:
@@ -452,7 +472,8 @@ def run_target(
 
         def event(source: str) -> Callable[[str, str], None]:
             def on_event(what: str, message: str) -> None:
-                log.event(source, what, message)
+                with contextlib.suppress(LogWriteError):  # the loop's next line stops the run
+                    log.event(source, what, message)
                 say(f"  [{source}] {what}: {message}")
 
             return on_event
@@ -551,6 +572,14 @@ def run_target(
                     f"{res.final_deg:.4f}°"
                 )
             return finish(outcome, message, res)
+        except LogWriteError as exc:
+            # the log cannot be written: nothing more is sent (every command is logged before
+            # it is sent), the links close, and the end line is tried (the disk may be full)
+            close_links()
+            message = f"{exc}: the run stopped, nothing was sent after the last line written"
+            with contextlib.suppress(LogWriteError):
+                log.end(Outcome.LOG_FAILED.label, Outcome.LOG_FAILED.exit_code, message=message)
+            return RunResult(Outcome.LOG_FAILED, message, None, log_path)
         except KeyboardInterrupt:
             stop_now = getattr(robot_link, "stop_now", None)
             if callable(stop_now):  # a move may be in flight: the arm stops where it is
@@ -559,6 +588,13 @@ def run_target(
             raise
         finally:
             close_links()
+
+
+def _check_output(key: str, path: Path) -> None:
+    """An output file a run will create: its folder must exist (checked before connecting)."""
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InputError(f"{key}: {path}: the folder {folder} does not exist")
 
 
 def _joints_missing(robot_link: Any) -> str:

@@ -15,6 +15,13 @@ Every line is written whole, flushed and ``fsync``-ed before the run goes on, so
 at any moment loses at most the line being written; :func:`read_session` reports a truncated
 last line instead of failing on it. Non-finite numbers are written as ``null``.
 
+Integrity: every line ends with ``"chain"``, the first 32 hex digits of the SHA-256 of the
+previous line's chain and this line's text before the field (the first line's previous chain
+is empty). A line changed after it was written (one digit) breaks the chain there:
+:class:`SessionScan` reads up to it, names it, and stops. A write that fails (a full disk) is
+undone to the last whole line, and every later write refuses at once (:class:`LogWriteError`):
+the log stays readable and the run stops.
+
 >>> import tempfile, pathlib
 >>> with tempfile.TemporaryDirectory() as d:
 ...     path = pathlib.Path(d) / "s.jsonl"
@@ -28,25 +35,38 @@ last line instead of failing on it. Non-finite numbers are written as ``null``.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+import re
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
 from trackloop import __version__
-from trackloop.errors import InputError
+from trackloop.errors import InputError, TrackloopError
 
 FORMAT = "trackloop-session"
-VERSION = 1
+VERSION = 2
+#: Versions this trackloop reads (version 1 has no integrity chain).
+READABLE = (1, 2)
 KINDS = ("session", "iteration", "event", "end")
+#: Longest line read, bytes (a header with a 100,000-sample calibration is a few MB).
+MAX_LINE_BYTES = 64 << 20
+_CHAIN_HEX = 32
+_TAIL = re.compile(rb',"chain":"([0-9a-f]{32})"\}$')
+
+
+class LogWriteError(TrackloopError):
+    """A session-log line could not be written (a full disk, a file-size limit): the log holds
+    every line before it, whole, and the run must stop before it sends anything more."""
 
 
 def to_json(value: Any) -> Any:
@@ -66,12 +86,22 @@ def to_json(value: Any) -> Any:
     return value
 
 
+def chain_of(previous: str, body: bytes) -> str:
+    """The chain value of a line: SHA-256 of the previous line's chain and of this line's text
+    before its ``chain`` field (``body``, ending before ``,"chain"``), first 32 hex digits."""
+    return hashlib.sha256(previous.encode("ascii") + body).hexdigest()[:_CHAIN_HEX]
+
+
 class SessionLog:
     """An open session log; use :meth:`create`. Each call writes, flushes and fsyncs a line."""
 
     def __init__(self, path: Path, fd: int) -> None:
         self.path = path
         self._fd = fd
+        self._chain = ""
+        self._size = 0
+        #: The error of the first write that failed; every write after it refuses at once.
+        self.failed: LogWriteError | None = None
 
     @classmethod
     def create(
@@ -82,7 +112,7 @@ class SessionLog:
         Raises
         ------
         InputError
-            If ``path`` exists or cannot be created.
+            If ``path`` exists or cannot be created, or its first line cannot be written.
         """
         path = Path(path)
         try:
@@ -94,29 +124,61 @@ class SessionLog:
         except OSError as exc:
             raise InputError(f"session log: cannot create {path}: {exc.strerror}") from None
         log = cls(path, fd)
-        log.write(
-            "session",
-            format=FORMAT,
-            version=VERSION,
-            trackloop_version=__version__,
-            started=datetime.now(UTC).isoformat(timespec="milliseconds"),
-            config=config,
-            calibration=calibration,
-        )
+        try:
+            log.write(
+                "session",
+                format=FORMAT,
+                version=VERSION,
+                trackloop_version=__version__,
+                started=datetime.now(UTC).isoformat(timespec="milliseconds"),
+                config=config,
+                calibration=calibration,
+            )
+        except LogWriteError as exc:
+            log.close()
+            raise InputError(str(exc)) from None
         return log
 
     def write(self, kind: str, **fields: Any) -> None:
-        """Append one line ``{"kind": kind, "t_wall": ..., **fields}`` and fsync it."""
+        """Append one line ``{"kind": kind, "t_wall": ..., **fields, "chain": ...}`` and fsync
+        it.
+
+        Raises
+        ------
+        LogWriteError
+            The line could not be written whole (the file is cut back to the line before), or
+            an earlier write failed.
+        """
         if kind not in KINDS:
             raise ValueError(f"kind: expected one of {', '.join(KINDS)}, got {kind!r}")
+        if self.failed is not None:
+            raise LogWriteError(f"{self.failed} (no line written since)")
+        if self._fd < 0:
+            raise LogWriteError(f"session log {self.path}: written after it was closed")
         doc = {"kind": kind, "t_wall": time.time(), **to_json(fields)}
-        line = json.dumps(doc, allow_nan=False, ensure_ascii=False, separators=(",", ":"))
-        data = (line + "\n").encode("utf-8")
+        text = json.dumps(doc, allow_nan=False, ensure_ascii=False, separators=(",", ":"))
+        body = text[:-1].encode("utf-8")  # without the closing brace
+        chain = chain_of(self._chain, body)
+        data = body + f',"chain":"{chain}"}}\n'.encode("ascii")
         view = memoryview(data)
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
-        os.fsync(self._fd)
+        try:
+            while view:
+                n = os.write(self._fd, view)
+                view = view[n:]
+            os.fsync(self._fd)
+        except OSError as exc:
+            self.failed = LogWriteError(
+                f"session log: cannot write {self.path} ({exc.strerror or exc}); it ends "
+                f"with the last whole line"
+            )
+            try:  # undo the part of the line that was written
+                os.ftruncate(self._fd, self._size)
+                os.fsync(self._fd)
+            except OSError:
+                pass
+            raise self.failed from None
+        self._size += len(data)
+        self._chain = chain
 
     def iteration(self, **fields: Any) -> None:
         self.write("iteration", **fields)
@@ -144,6 +206,143 @@ class SessionLog:
         self.close()
 
 
+def _open(p: Path) -> IO[bytes]:
+    try:
+        if p.exists() and not p.is_file() and not p.is_dir():
+            raise InputError(f"{p}: expected a session log file, got a device, FIFO or socket")
+        return p.open("rb")
+    except FileNotFoundError:
+        raise InputError(f"{p}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{p}: expected a session log file, got a directory") from None
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read ({exc.strerror})") from None
+
+
+class SessionScan:
+    """A session log read line by line (a large log is never held whole), its integrity
+    chain checked as it goes.
+
+    Opening it reads and checks the header (line 1: :attr:`header`); iterating yields the
+    other lines as dicts (with ``"_line"``, their line number), in order, and stops at the
+    first line that cannot be trusted: a truncated last line (:attr:`truncated_line`: the run
+    was killed while writing it), or a garbled line or a broken chain anywhere before
+    (:attr:`bad_line`, :attr:`problem`: the file was damaged or changed after it was written).
+    :attr:`end` is the end line when one was read; :attr:`verified` is false for a version 1
+    log, which has no chain.
+
+    Raises
+    ------
+    InputError
+        On opening: a missing or unreadable file, not a trackloop session log, an unknown
+        version.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self.end: dict[str, Any] | None = None
+        self.truncated_line: int | None = None
+        self.bad_line: int | None = None
+        self.problem: str | None = None
+        self.lines_read = 0
+        self._file = _open(self.path)
+        self._chain = ""
+        try:
+            first = self._next_raw()
+            doc = None if first is None else self._parse(first[0])
+            if (
+                doc is None
+                or doc.get("kind") != "session"
+                or doc.get("format") != FORMAT
+                or first is None
+            ):
+                raise InputError(
+                    f"{self.path}: not a trackloop session log (line 1 is not a JSON "
+                    f"{FORMAT} header)"
+                )
+            version = doc.get("version")
+            if version not in READABLE:
+                raise InputError(
+                    f"{self.path}: session log version {version!r}; this trackloop reads "
+                    f"versions {', '.join(map(str, READABLE))}"
+                )
+            self.verified = version != 1
+            if self.verified and not self._check(first[0]):
+                raise InputError(
+                    f"{self.path}, line 1: the header fails its integrity check (changed "
+                    "after it was written)"
+                )
+            doc["_line"] = 1
+            self.lines_read = 1
+            self.header: dict[str, Any] = doc
+        except BaseException:
+            self._file.close()
+            raise
+
+    def _next_raw(self) -> tuple[bytes, bool] | None:
+        """The next line (without its newline) and whether it was whole, or None at the end."""
+        raw = self._file.readline(MAX_LINE_BYTES + 1)
+        if not raw:
+            return None
+        whole = raw.endswith(b"\n")
+        if len(raw) > MAX_LINE_BYTES and not whole:
+            return raw, False  # longer than any line trackloop writes
+        return (raw[:-1] if whole else raw), whole
+
+    @staticmethod
+    def _parse(raw: bytes) -> dict[str, Any] | None:
+        try:
+            doc = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError, RecursionError):
+            return None
+        if not isinstance(doc, dict) or doc.get("kind") not in KINDS:
+            return None
+        return doc
+
+    def _check(self, raw: bytes) -> bool:
+        """Whether the line continues the chain (and move the chain on)."""
+        m = _TAIL.search(raw)
+        if m is None:
+            return False
+        chain = m.group(1).decode("ascii")
+        if chain_of(self._chain, raw[: m.start()]) != chain:
+            return False
+        self._chain = chain
+        return True
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        k = 1
+        try:
+            while True:
+                got = self._next_raw()
+                if got is None:
+                    return
+                raw, whole = got
+                k += 1
+                doc = self._parse(raw)
+                if doc is None or (self.verified and not self._check(raw)):
+                    if not whole:  # the last bytes of the file, without their newline
+                        self.truncated_line = k  # the line being written when it was killed
+                        return
+                    self.bad_line = k
+                    self.problem = (
+                        "not a session-log line (garbled JSON)"
+                        if doc is None
+                        else "fails its integrity check (the line was changed after it was written)"
+                    )
+                    return
+                doc["_line"] = k
+                self.lines_read = k
+                if doc["kind"] == "end":
+                    self.end = doc
+                yield doc
+        finally:
+            self._file.close()
+
+    def close(self) -> None:
+        self._file.close()
+
+
 @dataclass
 class Session:
     """A session log read back: its header, iterations, events, end (``None`` when the run
@@ -155,6 +354,7 @@ class Session:
     events: list[dict[str, Any]] = field(default_factory=list)
     end: dict[str, Any] | None = None
     truncated_line: int | None = None
+    verified: bool = True
 
     def lines(self) -> Iterator[dict[str, Any]]:
         """Iterations and events in the order they were written."""
@@ -162,61 +362,27 @@ class Session:
 
 
 def read_session(path: str | os.PathLike[str]) -> Session:
-    """Read a session log; a truncated or garbled *last* line is reported, not fatal.
+    """Read a whole session log (:class:`SessionScan`); a truncated *last* line is reported,
+    not fatal.
 
     Raises
     ------
     InputError
-        Missing or unreadable file, not a trackloop session log, or a bad line before the
-        last (naming the line).
+        Missing or unreadable file, not a trackloop session log, or a line before the last
+        that is garbled or fails the integrity chain (naming the line).
     """
-    p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{p}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{p}: expected a session log file, got a directory") from None
-    except OSError as exc:
-        raise InputError(f"{p}: cannot read ({exc.strerror})") from None
-    chunks = raw.split(b"\n")
-    complete = raw.endswith(b"\n")
-    if complete:
-        chunks = chunks[:-1]
-    docs: list[dict[str, Any]] = []
-    truncated: int | None = None
-    for k, chunk in enumerate(chunks, start=1):
-        last = k == len(chunks)
-        try:
-            doc = json.loads(chunk.decode("utf-8"))
-            if not isinstance(doc, dict) or doc.get("kind") not in KINDS:
-                raise ValueError("not a log line")
-        except (UnicodeDecodeError, ValueError):
-            if k == 1:
-                raise InputError(
-                    f"{p}: not a trackloop session log (line 1 is not a JSON session header)"
-                ) from None
-            if last:  # the line being written when the run was killed
-                truncated = k
-                break
-            raise InputError(f"{p}, line {k}: not a session-log line (garbled JSON)") from None
-        doc["_line"] = k  # a whole last object that only lost its newline is kept
-        docs.append(doc)
-    if not docs or docs[0].get("kind") != "session" or docs[0].get("format") != FORMAT:
-        raise InputError(f"{p}: not a trackloop session log (no {FORMAT} header on line 1)")
-    if docs[0].get("version") != VERSION:
-        raise InputError(
-            f"{p}: session log version {docs[0].get('version')!r}; this trackloop reads "
-            f"version {VERSION}"
-        )
-    s = Session(p, docs[0], truncated_line=truncated)
-    for d in docs[1:]:
+    scan = SessionScan(path)
+    s = Session(scan.path, scan.header, verified=scan.verified)
+    for d in scan:
         if d["kind"] == "iteration":
             s.iterations.append(d)
         elif d["kind"] == "event":
             s.events.append(d)
         elif d["kind"] == "end":
             s.end = d
+    if scan.bad_line is not None:
+        raise InputError(f"{scan.path}, line {scan.bad_line}: {scan.problem}")
+    s.truncated_line = scan.truncated_line
     return s
 
 

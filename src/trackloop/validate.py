@@ -24,6 +24,11 @@ import numpy as np
 
 from trackloop.errors import InputError
 
+#: Largest length any setting or option may give, mm (1 km): one cap for every length.
+MAX_LENGTH_MM = 1_000_000.0
+#: Largest angle any setting or option may give, degrees (the length of a rotation vector too).
+MAX_ANGLE_DEG = 360.0
+
 
 def is_number(value: object) -> bool:
     """True for a real number (Python or numpy scalar) that is not a ``bool``."""

@@ -12,10 +12,7 @@ from typing import Any
 import numpy as np
 
 from trackloop.errors import InputError
-
-#: Largest angle an option takes, degrees, and largest length, mm (1 km).
-MAX_ANGLE_DEG = 360.0
-MAX_LENGTH_MM = 1_000_000.0
+from trackloop.validate import MAX_ANGLE_DEG, MAX_LENGTH_MM  # the caps of every option
 
 
 class HelpFormatter(argparse.HelpFormatter):

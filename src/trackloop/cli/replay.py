@@ -1,22 +1,34 @@
-"""``trackloop replay LOG``: print a session log and draw its residuals."""
+"""``trackloop replay LOG``: print a session log and draw its residuals.
+
+The log is read line by line (a log of any size is never held whole; each line is printed as it
+is read) and its integrity chain checked: the lines before the first that fails it are shown,
+that line is named, and the exit code is 2.
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 from typing import Any
 
 from trackloop.cli import _args
+from trackloop.errors import InputError
+
+#: Longest message shown per line, characters (the whole is in the log).
+MESSAGE_CHARS = 400
 
 
 def register(sub: Any) -> None:
     p = sub.add_parser(
         "replay",
         help="print a session log of `trackloop target` and plot its residuals",
-        description="Reads a session log (JSON Lines, docs/session-log.md), prints every "
-        "iteration and event and the outcome, and draws the residual per iteration (mm and "
-        "deg, log scale) to a PNG. A truncated last line (a run killed mid-write) is reported.",
+        description="Reads a session log (JSON Lines, docs/session-log.md) line by line, checks "
+        "its integrity chain, prints every iteration and event and the outcome, and draws the "
+        "residual per iteration (mm and deg, log scale) to a PNG. A truncated last line (a run "
+        "killed mid-write) is reported; a line changed after it was written is named, the lines "
+        "before it shown (exit 2).",
     )
     p.add_argument("log", type=Path, help="session log (.jsonl)")
     p.add_argument(
@@ -29,27 +41,45 @@ def register(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
-def _fmt_row(it: dict[str, Any]) -> tuple[str, str, str, str, str]:
-    return (
-        str(it.get("moves", "?")),
-        _args.num(it.get("residual_mm"), ".3f"),
-        _args.num(it.get("residual_deg"), ".4f"),
-        str(it.get("decision", "?")),
-        str(it.get("message") or ""),
+def _number(v: Any) -> float | None:
+    """A finite number of the log, or None (absent, null, not a number)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    x = float(v)
+    return x if math.isfinite(x) else None
+
+
+def _text(v: Any, limit: int = MESSAGE_CHARS) -> str:
+    s = v if isinstance(v, str) else "" if v is None else repr(v)
+    s = " ".join(s.split())  # one line, whatever the log holds
+    return s if len(s) <= limit else s[: limit - 1] + "…"
+
+
+def _fixed(x: float | None, digits: int) -> str:
+    """``0.123`` with ``digits`` decimals, or ``3.98e+15`` for a runaway value."""
+    if x is not None and abs(x) >= 1e5:
+        return f"{x:.3g}"
+    return _args.num(x, f".{digits}f")
+
+
+def _fmt_row(it: dict[str, Any]) -> str:
+    moves = it.get("moves")
+    m = str(moves) if isinstance(moves, int) and not isinstance(moves, bool) else "?"
+    mm = _fixed(_number(it.get("residual_mm")), 3)
+    deg = _fixed(_number(it.get("residual_deg")), 4)
+    msg = _text(it.get("message"))
+    return f"{m:>5}  {mm:>10}  {deg:>9}  {_text(it.get('decision'), 24):<22}" + (
+        f"  {msg}" if msg else ""
     )
 
 
-def _moves_done(end: dict[str, Any], iterations: list[dict[str, Any]]) -> str:
-    """``"3 moves"`` from the end line, or counted from the iterations when the run ended
-    before the loop did (an interrupted run: its end line has no count)."""
-    n = end.get("iterations")
-    if isinstance(n, int) and not isinstance(n, bool):
-        return f"{n} move{'s' if n != 1 else ''}"
-    sent = sum(1 for it in iterations if it.get("decision") == "move")
-    return f"{sent} move{'s' if sent != 1 else ''} commanded (counted from the log)"
+def _fmt_event(ev: dict[str, Any]) -> str:
+    what = f"[{_text(ev.get('source'), 12)}] {_text(ev.get('what'), 40)}"
+    return f"{'':>5}  {'':>10}  {'':>9}  {what:<22}  {_text(ev.get('message'))}"
 
 
-def plot_residuals(iterations: list[dict[str, Any]], path: Path, title: str) -> None:
+def plot_residuals(rows: list[tuple[int, float, float | None]], path: Path, title: str) -> None:
+    """The residual per iteration, mm and deg, log scale; ``rows`` are (moves, mm, deg)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -57,16 +87,10 @@ def plot_residuals(iterations: list[dict[str, Any]], path: Path, title: str) -> 
 
     from trackloop.atomic import atomic_path
 
-    rows = [it for it in iterations if it.get("residual_mm") is not None]
-    moves = [int(it["moves"]) for it in rows]
+    moves = [r[0] for r in rows]
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    ax.semilogy(moves, [max(float(it["residual_mm"]), 1e-6) for it in rows], "o-", label="mm")
-    ax.semilogy(
-        moves,
-        [max(float(it["residual_deg"] or 0.0), 1e-6) for it in rows],
-        "s--",
-        label="deg",
-    )
+    ax.semilogy(moves, [max(r[1], 1e-6) for r in rows], "o-", label="mm")
+    ax.semilogy(moves, [max(r[2] or 0.0, 1e-6) for r in rows], "s--", label="deg")
     ax.set_xlabel("moves")
     ax.set_ylabel("residual (log scale)")
     ax.set_title(title, fontsize=9)
@@ -79,54 +103,69 @@ def plot_residuals(iterations: list[dict[str, Any]], path: Path, title: str) -> 
     plt.close(fig)
 
 
+def _moves_done(end: dict[str, Any], commanded: int) -> str:
+    """``"3 moves"`` from the end line, or counted from the iterations when the run ended
+    before the loop did (an interrupted run: its end line has no count)."""
+    n = end.get("iterations")
+    if isinstance(n, int) and not isinstance(n, bool):
+        return f"{n} move{'s' if n != 1 else ''}"
+    return f"{commanded} move{'s' if commanded != 1 else ''} commanded (counted from the log)"
+
+
 def run(args: argparse.Namespace) -> int:
     from trackloop.atomic import refuse_overwriting_inputs
-    from trackloop.sessionlog import read_session
+    from trackloop.sessionlog import SessionScan
 
     t0 = time.perf_counter()
-    s = read_session(args.log)
     png = args.png if args.png is not None else args.log.with_suffix(".png")
     if not args.no_plot:
         refuse_overwriting_inputs({"--png": png}, {"log": args.log})
+        folder = png.parent if str(png.parent) else Path(".")
+        if not folder.is_dir():
+            raise InputError(f"--png {png}: the folder {folder} does not exist")
+    scan = SessionScan(args.log)  # the header: a bad file is refused before anything is shown
     console = _args.console(markup=False)
-    h = s.header
+    h = scan.header
     console.print(
-        f"session {s.path}: started {h.get('started')}, trackloop {h.get('trackloop_version')}"
+        f"session {scan.path}: started {_text(h.get('started'), 40)}, trackloop "
+        f"{_text(h.get('trackloop_version'), 20)}"
+        + ("" if scan.verified else " (version 1 log: no integrity chain to check)")
     )
-    from rich.table import Table
-
-    table = Table()
-    for col in ("moves", "residual mm", "residual deg", "decision", "message"):
-        table.add_column(col, justify="right" if "residual" in col or col == "moves" else "left")
-    for line in s.lines():
+    console.print(f"{'moves':>5}  {'residual mm':>10}  {'res. deg':>9}  {'decision':<22}  message")
+    rows: list[tuple[int, float, float | None]] = []
+    commanded = 0
+    for line in scan:
         if line["kind"] == "iteration":
-            table.add_row(*_fmt_row(line))
-        else:
-            table.add_row(
-                "",
-                "",
-                "",
-                f"[{line.get('source')}] {line.get('what')}",
-                str(line.get("message") or ""),
-            )
-    console.print(table)
-    if s.truncated_line is not None:
+            console.print(_fmt_row(line))
+            mm, moves = _number(line.get("residual_mm")), line.get("moves")
+            if mm is not None and isinstance(moves, int) and not isinstance(moves, bool):
+                rows.append((moves, mm, _number(line.get("residual_deg"))))
+            commanded += line.get("decision") == "move"
+        elif line["kind"] == "event":
+            console.print(_fmt_event(line))
+    if scan.bad_line is not None:
+        raise InputError(
+            f"{scan.path}, line {scan.bad_line}: {scan.problem}; the {scan.lines_read} lines "
+            "before it are shown above, nothing after it"
+        )
+    if scan.truncated_line is not None:
         console.print(
-            f"note: line {s.truncated_line} is truncated (the run was stopped while writing "
+            f"note: line {scan.truncated_line} is truncated (the run was stopped while writing "
             "it); every line before it was read"
         )
-    if s.end is None:
+    if scan.end is None:
         console.print("the session has no end line: the run was interrupted")
     else:
-        e = s.end
+        e = scan.end
+        message = _text(e.get("message"))
         console.print(
-            f"outcome: {e.get('outcome')} (exit code {e.get('exit_code')}) after "
-            f"{_moves_done(e, s.iterations)}, final {_args.num(e.get('final_mm'), '.3f')} mm / "
-            f"{_args.num(e.get('final_deg'), '.4f')} deg"
-            + (f": {e['message']}" if e.get("message") else "")
+            f"outcome: {_text(e.get('outcome'), 40)} (exit code {_text(e.get('exit_code'), 8)}) "
+            f"after {_moves_done(e, commanded)}, final {_fixed(_number(e.get('final_mm')), 3)}"
+            f" mm / {_fixed(_number(e.get('final_deg')), 4)} deg"
+            + (f": {message}" if message else "")
         )
     if not args.no_plot:
-        plot_residuals(s.iterations, png, f"{s.path.name}: residual per iteration")
+        plot_residuals(rows, png, f"{scan.path.name}: residual per iteration")
         console.print(f"wrote {png}")
     console.print(f"elapsed {time.perf_counter() - t0:.2f} s")
     return 0

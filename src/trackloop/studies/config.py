@@ -19,7 +19,7 @@ import numpy as np
 from trackloop.errors import InputError
 from trackloop.geometry.transforms import PAPER_DIRECTION_V, TRISECTRIX
 from trackloop.targeting.stopping import MAX_ITERATIONS, StopRule
-from trackloop.validate import is_number, number, whole
+from trackloop.validate import MAX_ANGLE_DEG, MAX_LENGTH_MM, is_number, number, whole
 
 Variation = Literal["B0_theta", "B0_d", "T_theta", "T_d"]
 VARIATIONS: tuple[Variation, ...] = get_args(Variation)
@@ -37,10 +37,8 @@ UNITS: dict[Variation, str] = {"B0_theta": "deg", "B0_d": "mm", "T_theta": "deg"
 MAX_TRIALS = 50_000_000
 #: Most values one sweep may hold.
 MAX_SWEEP_VALUES = 10_000_000
-#: Largest angle a setting may give, degrees (sweep ends, the length of a rotation vector).
-MAX_ANGLE_DEG = 360.0
-#: Largest length a setting may give, mm (sweep ends, translation components): 1 km.
-MAX_LENGTH_MM = 1_000_000.0
+# MAX_ANGLE_DEG, MAX_LENGTH_MM (trackloop.validate): the largest angle (sweep ends, the length
+# of a rotation vector) and length (sweep ends, translation components) a setting may give.
 #: Longest label (``preset``).
 MAX_LABEL = 64
 #: Lab preset (trackloop.studies.lab): repetitions of its grid, tracker frames averaged per
@@ -178,7 +176,7 @@ class PoseSpec:
 _SWEEPS = ("n_theta_deg", "b0_theta_deg", "b0_d_mm", "t_theta_deg", "t_d_mm")
 _POSES = ("b0_nominal", "t_nominal")
 _VECTORS = ("n_axis", "b0_axis", "t_axis", "b0_dir", "t_dir")
-_RULE_KEYS = ("tol_mm", "tol_deg", "max_iterations", "divergence_factor")
+_RULE_KEYS = ("tol_mm", "tol_deg", "max_iterations", "divergence_factor", "divergence_lever_mm")
 
 
 def _n_trials(sweeps: dict[str, Sweep]) -> int:
@@ -192,6 +190,7 @@ def _check_rule(rule: Any, n_trials: int) -> None:
     number(rule.tol_deg, "rule.tol_deg", above=0.0, below=180.0)
     check_max_iterations(rule.max_iterations, "rule.max_iterations", n_trials)
     number(rule.divergence_factor, "rule.divergence_factor", above=1.0)
+    number(rule.divergence_lever_mm, "rule.divergence_lever_mm", non_negative=True)
 
 
 @dataclass(frozen=True, slots=True)
@@ -386,6 +385,10 @@ def _from_mapping(base: StudyConfig, data: Any) -> StudyConfig:
             vals["divergence_factor"] = number(
                 r["divergence_factor"], "rule.divergence_factor", above=1.0
             )
+        if "divergence_lever_mm" in r:
+            vals["divergence_lever_mm"] = number(
+                r["divergence_lever_mm"], "rule.divergence_lever_mm", non_negative=True
+            )
         changes["rule"] = _under("rule", lambda: StopRule(**vals))
     for key in ("side", "gain", "seed", "preset", "strategy"):
         if key in d:
@@ -400,8 +403,9 @@ def config_from_mapping(base: StudyConfig, data: Any, source: str = "config") ->
     ``{start, stop, step}``); ``b0_nominal``, ``t_nominal`` (``{rotvec_deg, translation_mm}``;
     a part not given keeps ``base``'s); ``side``; ``n_axis``, ``b0_axis``, ``t_axis``,
     ``b0_dir``, ``t_dir`` (``[x, y, z]``); ``rule`` (``{tol_mm, tol_deg, max_iterations,
-    divergence_factor}``; keys not given keep ``base``'s); ``gain``; ``seed``; ``preset`` (a
-    label). Every error reads ``SOURCE: key.path: what was expected, got what``.
+    divergence_factor, divergence_lever_mm}``; keys not given keep ``base``'s); ``gain``;
+    ``seed``; ``preset`` (a label). Every error reads ``SOURCE: key.path: what was expected,
+    got what``.
     """
     try:
         return _from_mapping(base, data)
