@@ -413,3 +413,18 @@ def test_output_paths_are_checked_before_connecting(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="does not exist"):
         run_target(missing, open_tracker=never, open_robot=never)
     assert opened == [] and not (tmp_path / "one.jsonl").exists()
+
+
+def test_a_refined_calibration_is_not_written_from_motions_the_run_stopped_on(
+    tmp_path: Path,
+) -> None:
+    """A refining run stopped because a move was not seen as commanded (here a slip in the
+    holder) does not hand its pairs on as the next run's calibration."""
+    s = setup(tmp_path, error_deg=30.0, seed=1)
+    cfg = s.config("slip", loop={"strategy": "refine", "tol_mm": 0.01})
+    res, _, _ = run(s, cfg, Scripted({("tracker", 3): "slip"}), seed=1, frames=30)
+    assert res.loop is not None and res.loop.stop_reason is Decision.TOOL_MOVED
+    assert res.refined_calibration is None and cfg.refined_calibration is not None
+    assert not cfg.refined_calibration.exists()
+    notes = [e["message"] for e in log_lines(cfg) if e.get("what") == "refined_calibration"]
+    assert notes and notes[0].startswith("not written: the run stopped on tool_moved")

@@ -64,6 +64,16 @@ class Outcome(Enum):
         return self.value[1]
 
 
+#: Stop reasons after which a refining run's calibration is not written: the motions it was
+#: refined from are the ones the run stopped on, with why they are not trusted.
+UNTRUSTED_MOTIONS: dict[Decision, str] = {
+    Decision.TRACKING_FROZEN: "the last measurements were not live",
+    Decision.ROBOT_DID_NOT_FOLLOW: "the robot did not make the motions it reported",
+    Decision.TOOL_MOVED: "the tool moved in its holder, or the motions were not the commanded ones",
+    Decision.UNCOMMANDED_MOTION: "the arm moved without a command",
+    Decision.MODEL_MISMATCH: "the measured motions do not match the commanded ones",
+}
+
 #: The outcome of each stop reason of the loop.
 OUTCOMES: dict[Decision, Outcome] = {
     Decision.CONVERGED: Outcome.REACHED,
@@ -94,7 +104,7 @@ _TOP_KEYS = (
     "loop",
     "safety",
 )
-_RULE_KEYS = ("tol_mm", "tol_deg", "max_iterations", "divergence_factor")
+_RULE_KEYS = ("tol_mm", "tol_deg", "max_iterations", "divergence_factor", "divergence_lever_mm")
 _LOOP_KEYS = (*_RULE_KEYS, "gain", "strategy", "backtrack", "noise_mm", "noise_deg")
 _TARGET_KEYS = ("source", "rotvec_deg", "translation_mm", "frames")
 _SAFETY_KEYS = (*SafetyLimits.__dataclass_fields__, "kinematics", "tool_length_mm")
@@ -489,26 +499,27 @@ def run_target(
 
         def finish(outcome: Outcome, message: str, res: LoopResult | None, **kw: Any) -> RunResult:
             close_links()  # their last events go before the end line, which is the last
-            if (
-                refined_path is not None
-                and res is not None
-                and res.refined is not None
-                and res.refined.pairs > 0
-                and not dry_run
-            ):
-                try:
-                    write_refined_calibration(refined_path, cfg.calibration, res.refined, log_path)
-                    log.event(
-                        "session",
-                        "refined_calibration",
-                        f"written to {refined_path}",
-                        **res.refined.as_dict(),
-                    )
-                    say(f"  refined calibration: {refined_path}")
-                    kw["refined_calibration"] = refined_path
-                except (TrackloopError, OSError) as exc:
-                    log.event("session", "refined_calibration", f"not written: {exc}")
-                    say(f"  refined calibration not written: {exc}")
+            refined = None if res is None or dry_run else res.refined
+            if refined_path is not None and res is not None and refined and refined.pairs > 0:
+                suspect = UNTRUSTED_MOTIONS.get(res.stop_reason)
+                if suspect is not None:  # its pairs may hold the fault itself
+                    why = f"not written: the run stopped on {res.stop_reason.label} ({suspect})"
+                    log.event("session", "refined_calibration", why)
+                    say(f"  refined calibration {why}")
+                else:
+                    try:
+                        write_refined_calibration(refined_path, cfg.calibration, refined, log_path)
+                        log.event(
+                            "session",
+                            "refined_calibration",
+                            f"written to {refined_path}",
+                            **refined.as_dict(),
+                        )
+                        say(f"  refined calibration: {refined_path}")
+                        kw["refined_calibration"] = refined_path
+                    except (TrackloopError, OSError) as exc:
+                        log.event("session", "refined_calibration", f"not written: {exc}")
+                        say(f"  refined calibration not written: {exc}")
             log.end(
                 outcome.label,
                 outcome.exit_code,

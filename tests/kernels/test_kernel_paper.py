@@ -155,19 +155,71 @@ def test_angle_free_rotation_test_decides_as_the_angle(rel):
     w, (x, y, z) = math.cos(half), math.sin(half) * axis
     rad = 2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), abs(w))
     for mm, moves in ((0.1, 3), (0.1, 100), (5.0, 2), (50.0, 1), (float("nan"), 0)):
-        want = int(rule.decide(mm, rad, 1.0, moves))
-        got = paper._decide_quat(
+        want = int(rule.decide(mm, rad, 1.0, moves, 0.0))
+        got = _decide_quat(rule, mm, (float(w), float(x), float(y), float(z)), 1.0, 0.0, moves)
+        assert got == want, (rel, mm, moves)
+
+
+def _decide_quat(
+    rule: StopRule,
+    mm: float,
+    q: tuple[float, float, float, float],
+    initial_mm: float,
+    initial_rad: float,
+    moves: int,
+) -> int:
+    w, x, y, z = q
+    return int(
+        paper._decide_quat(
             mm,
             w,
             x,
             y,
             z,
-            1.0,
+            initial_mm,
+            initial_rad,
             moves,
             rule.tol_mm,
             rule.tol_rad,
             math.tan(0.5 * rule.tol_rad),
             rule.max_iterations,
             rule.divergence_factor,
+            rule.divergence_lever_mm,
         )
-        assert got == want, (rel, mm, moves)
+    )
+
+
+@pytest.mark.parametrize("lever", [0.0, 100.0, 1000.0])
+def test_divergence_with_the_rotation_decides_as_the_stop_rule(lever):
+    """The size ``mm + lever · rad`` against ``factor · max(initial size, tol size)``: the
+    kernel's shortcuts (``mm`` alone decides where it can) give ``StopRule.decide``'s codes on
+    both sides of the bound, for residuals up to a half turn."""
+    rule = StopRule(divergence_lever_mm=lever)
+    rng = np.random.default_rng(12)
+    for _ in range(400):
+        angle = float(rng.uniform(0.0, math.pi))
+        axis = tf.unit_vector(rng.normal(size=3))
+        q = (math.cos(angle / 2), *(math.sin(angle / 2) * axis))
+        rad = 2.0 * math.atan2(math.sqrt(sum(v * v for v in q[1:])), abs(q[0]))
+        i_mm, i_rad = float(rng.uniform(0, 20)), float(rng.uniform(0, 1.0))
+        bound = rule.divergence_factor * max(i_mm + lever * i_rad, rule.tol_size)
+        for mm in (0.0, 0.5, bound - lever * rad - 1e-9, bound - lever * rad + 1e-9, bound + 1):
+            if mm < 0:
+                continue
+            want = int(rule.decide(mm, rad, i_mm, 3, i_rad))
+            assert _decide_quat(rule, mm, q, i_mm, i_rad, 3) == want, (mm, rad, i_mm, i_rad)
+            assert (
+                paper.decide(
+                    mm,
+                    rad,
+                    i_mm,
+                    i_rad,
+                    3,
+                    rule.tol_mm,
+                    rule.tol_rad,
+                    rule.max_iterations,
+                    rule.divergence_factor,
+                    lever,
+                )
+                == want
+            )

@@ -163,7 +163,7 @@ def test_toml_refuses_a_key_given_twice(tmp_path):
         (
             {"rule": {"tol": 1}},
             "study.json: rule: unknown key 'tol', expected one of tol_mm, "
-            "tol_deg, max_iterations, divergence_factor",
+            "tol_deg, max_iterations, divergence_factor, divergence_lever_mm",
         ),
         (
             {"t_nominal": 5},

@@ -198,8 +198,10 @@ def test_a_planted_bad_pair_falls_back_and_the_loop_still_converges() -> None:
     result = TargetingLoop(X_est, strategy="refine").run(robot, tracker, T)
     assert result.converged, result.stop_reason
     assert result.refined is not None
-    assert result.refined.fallbacks + result.refined.rejected >= 1
-    assert result.refined.fallbacks >= 1
+    # the planted frame spoils the pairs on both sides of it: they are refused, dropped as
+    # outliers (the window's motions accuse that measurement) or undone by a fallback
+    assert result.refined.fallbacks + result.refined.outliers >= 1
+    assert result.refined.fallbacks + result.refined.rejected + result.refined.outliers >= 2
     # the estimate it ends with is the true X = I (within the modelled motion accuracy): the
     # planted pair was left out
     err = tf.compose(tf.inverse(result.refined.T_tcp_tool), np.eye(4))

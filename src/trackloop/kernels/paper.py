@@ -46,23 +46,32 @@ _CAP = int(Decision.MAX_ITERATIONS)
 
 
 @njit(cache=True, fastmath=False, inline="always")
+def _bound(initial_mm: float, initial_rad: float, tol_size: float, lever: float) -> float:
+    """``max(initial size, tol_size)`` of :meth:`StopRule.decide` (``np.maximum``: NaN wins)."""
+    start = initial_mm + lever * initial_rad
+    return start if (math.isnan(start) or start > tol_size) else tol_size
+
+
+@njit(cache=True, fastmath=False, inline="always")
 def decide(
     mm: float,
     rad: float,
     initial_mm: float,
+    initial_rad: float,
     moves: int,
     tol_mm: float,
     tol_rad: float,
     max_iterations: int,
     divergence_factor: float,
+    lever: float,
 ) -> int:
-    """:meth:`trackloop.targeting.stopping.StopRule.decide` for one residual."""
+    """:meth:`trackloop.targeting.stopping.StopRule.decide` for one residual (with its
+    initial rotation; ``lever`` is ``divergence_lever_mm``)."""
     finite = math.isfinite(mm) and math.isfinite(rad)
     if finite and mm < tol_mm and rad < tol_rad:
         return _CONVERGED
-    # np.maximum: NaN wins
-    floor = initial_mm if (math.isnan(initial_mm) or initial_mm > tol_mm) else tol_mm
-    if not finite or mm > divergence_factor * floor:
+    floor = _bound(initial_mm, initial_rad, tol_mm + lever * tol_rad, lever)
+    if not finite or mm + lever * rad > divergence_factor * floor:
         return _DIVERGED
     if moves >= max_iterations:
         return _CAP
@@ -77,19 +86,24 @@ def _decide_quat(
     y: float,
     z: float,
     initial_mm: float,
+    initial_rad: float,
     moves: int,
     tol_mm: float,
     tol_rad: float,
     tan_half_tol: float,
     max_iterations: int,
     divergence_factor: float,
+    lever: float,
 ) -> int:
     """:func:`decide` for a residual given as ``mm`` and the quaternion of its rotation, with
     the same outcome as computing the angle first.
 
     ``2 atan2(|q_v|, |q_w|) < tol`` is ``|q_v| < tan(tol / 2) |q_w|``; that product decides
     unless the two sides agree to 1e-9 (relative), where the angle itself is computed, as it
-    is for non-finite input. This saves the ``atan2`` of every step but the last.
+    is for non-finite input. The divergence test ``mm + lever · angle > bound`` needs the
+    angle only where ``mm`` alone does not decide it (``mm > bound``: diverged whatever the
+    angle; ``mm + lever · π ≤ bound``: not, whatever it is). This saves the ``atan2`` of
+    nearly every step but the last.
     """
     sv = math.sqrt(x * x + y * y + z * z)
     aw = abs(w)
@@ -98,14 +112,40 @@ def _decide_quat(
         if abs(d) > 1e-9 * (sv + tan_half_tol * aw):
             if mm < tol_mm and d < 0.0:
                 return _CONVERGED
-            floor = initial_mm if (math.isnan(initial_mm) or initial_mm > tol_mm) else tol_mm
-            if mm > divergence_factor * floor:
+            bound = divergence_factor * _bound(
+                initial_mm, initial_rad, tol_mm + lever * tol_rad, lever
+            )
+            if mm > bound:
                 return _DIVERGED
+            if mm + lever * math.pi > bound:  # undecided by mm alone: the angle decides
+                return decide(
+                    mm,
+                    2.0 * math.atan2(sv, aw),
+                    initial_mm,
+                    initial_rad,
+                    moves,
+                    tol_mm,
+                    tol_rad,
+                    max_iterations,
+                    divergence_factor,
+                    lever,
+                )
             if moves >= max_iterations:
                 return _CAP
             return _MOVE
     rad = 2.0 * math.atan2(sv, aw)
-    return decide(mm, rad, initial_mm, moves, tol_mm, tol_rad, max_iterations, divergence_factor)
+    return decide(
+        mm,
+        rad,
+        initial_mm,
+        initial_rad,
+        moves,
+        tol_mm,
+        tol_rad,
+        max_iterations,
+        divergence_factor,
+        lever,
+    )
 
 
 @njit(cache=True, fastmath=False, inline="always")
@@ -140,6 +180,7 @@ def _paper_trial(
     tan_half_tol: float,
     max_iterations: int,
     divergence_factor: float,
+    lever: float,
     gain: float,
     keep_pose: bool,
     stop: np.ndarray,
@@ -163,6 +204,7 @@ def _paper_trial(
         x0, x1, x2 = 0.0, 0.0, 0.0
     moves = 0
     initial = 0.0
+    initial_rad = 0.0
     while True:
         # the model, eq. 8: M = B X (X true; identity when not given)
         if has_true_x:
@@ -178,6 +220,7 @@ def _paper_trial(
         mm = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
         if moves == 0:
             initial = mm
+            initial_rad = so3.quat_angle(rw, rx, ry, rz)
         code = _decide_quat(
             mm,
             rw,
@@ -185,12 +228,14 @@ def _paper_trial(
             ry,
             rz,
             initial,
+            initial_rad,
             moves,
             tol_mm,
             tol_rad,
             tan_half_tol,
             max_iterations,
             divergence_factor,
+            lever,
         )
         if code != _MOVE:
             stop[i] = code
@@ -234,6 +279,7 @@ def _paper_kernel(
     tan_half_tol: float,
     max_iterations: int,
     divergence_factor: float,
+    lever: float,
     gain: float,
     keep_pose: bool,
     stop: np.ndarray,
@@ -259,6 +305,7 @@ def _paper_kernel(
                     tan_half_tol,
                     max_iterations,
                     divergence_factor,
+                    lever,
                     gain,
                     keep_pose,
                     stop,
@@ -343,6 +390,7 @@ def run_batch_compiled(
         math.tan(0.5 * rule.tol_rad),
         rule.max_iterations,
         rule.divergence_factor,
+        rule.divergence_lever_mm,
         float(gain),
         keep_final_pose,
         stop,

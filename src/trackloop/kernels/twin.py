@@ -67,6 +67,7 @@ def _step_lane(
     max_iterations: int,
     moves: int,
     initial_mm: np.ndarray,
+    initial_rad: np.ndarray,
     code: np.ndarray,
     mm: np.ndarray,
     rad: np.ndarray,
@@ -100,7 +101,19 @@ def _step_lane(
             e_rad = so3.trace_angle(R)
             if moves == 0:
                 initial_mm[i] = e_mm
-            c = decide(e_mm, e_rad, initial_mm[i], moves, rule[0], rule[1], max_iterations, rule[2])
+                initial_rad[i] = e_rad
+            c = decide(
+                e_mm,
+                e_rad,
+                initial_mm[i],
+                initial_rad[i],
+                moves,
+                rule[0],
+                rule[1],
+                max_iterations,
+                rule[2],
+                rule[3],
+            )
             if reason != 0:
                 c = _NO_MEASUREMENT
             code[r] = c
@@ -142,6 +155,7 @@ def twin_step(
     max_iterations: int,
     moves: int,
     initial_mm: np.ndarray,
+    initial_rad: np.ndarray,
     code: np.ndarray,
     mm: np.ndarray,
     rad: np.ndarray,
@@ -152,8 +166,8 @@ def twin_step(
     the trials that go on write the next command into ``command[i]``. Per row ``r``: the
     decision ``code[r]`` (``MOVE`` for those), the measured residual ``mm[r]``, ``rad[r]``
     and the true one ``true_mm[r]``, ``true_rad[r]``; ``Z`` (m, k, 3) are the rows' standard
-    normals; ``rule`` = tol_mm, tol_rad, divergence_factor; ``initial_mm`` (n,) is set at
-    ``moves == 0``."""
+    normals; ``rule`` = tol_mm, tol_rad, divergence_factor, divergence_lever_mm;
+    ``initial_mm``, ``initial_rad`` (n,) are set at ``moves == 0``."""
     lanes = n_lanes(active.shape[0])
     for lane in prange(lanes):
         _step_lane(
@@ -180,6 +194,7 @@ def twin_step(
             max_iterations,
             moves,
             initial_mm,
+            initial_rad,
             code,
             mm,
             rad,
@@ -245,8 +260,9 @@ def run_twin_batch_compiled(
     drf = ktr.DRFModel(scene.tracker, scene.tool_drf, frames)
     T_tb = _contiguous(scene.T_tracker_base)
     X = _contiguous(scene.T_tcp_tool)
-    rule_f = np.array([rule.tol_mm, rule.tol_rad, rule.divergence_factor])
+    rule_f = np.array([rule.tol_mm, rule.tol_rad, rule.divergence_factor, rule.divergence_lever_mm])
     initial_mm = np.zeros(n)
+    initial_rad = np.zeros(n)
     moves = 0
     moves_total = 0
     while active.size:
@@ -276,6 +292,7 @@ def run_twin_batch_compiled(
             rule.max_iterations,
             moves,
             initial_mm,
+            initial_rad,
             code,
             mm,
             rad,

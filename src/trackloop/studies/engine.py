@@ -128,7 +128,10 @@ def run_batch(
         How residuals become moves (:mod:`trackloop.targeting.strategies`); the paper's loop
         with ``gain`` when omitted (its ``gain`` then replaces ``gain``). Any strategy but the
         plain paper loop runs on 4x4 matrices (``"rigid-matrix"``) through its corrector, which
-        the result keeps (``corrector``: the final calibration estimates).
+        the result keeps (``corrector``: the final calibration estimates, after its
+        :meth:`~trackloop.targeting.strategies.Corrector.finish`). A trial whose corrector
+        flags a model error (``corrector.model_error``) stops as ``model_mismatch`` before its
+        next move is sent, as the single-trial loop stops.
     backend : "numpy" or "compiled", optional
         Implementation of the plain paper loop with ``"rigid"`` arithmetic
         (:mod:`trackloop.kernels`; default: compiled when numba is there, else the
@@ -172,7 +175,7 @@ def run_batch(
     Xt = None if T_tcp_tool_true is None else be.load(T_tcp_tool_true)
     active = np.arange(n)  # trial ids of the batch rows
     alive = np.ones(n, dtype=bool)  # rows still running (finished rows wait for compaction)
-    initial_mm = np.zeros(0)
+    initial_mm = initial_rad = np.zeros(0)
     moves = 0
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         while True:
@@ -180,8 +183,8 @@ def run_batch(
             R = law.residual(M, Tg, be.alg)  # eq. 2
             mm, rad = be.measures(R)
             if moves == 0:
-                initial_mm = mm
-            code = rule.decide(mm, rad, initial_mm, moves)
+                initial_mm, initial_rad = mm, rad
+            code = rule.decide(mm, rad, initial_mm, moves, initial_rad)
             done = alive & (code != Decision.MOVE)
             if done.any():
                 rows = np.flatnonzero(done)
@@ -192,6 +195,8 @@ def run_batch(
                 fin_deg[ids] = np.degrees(rad[rows])
                 if fin_pose is not None:
                     fin_pose[ids] = be.dump(be.take(B, rows))
+                if corrector is not None:  # the last move's pair, for the final refit
+                    corrector.observe(ids, B[rows], M[rows], R[rows])
                 alive &= ~done
             n_alive = int(alive.sum())
             if progress is not None:
@@ -200,7 +205,8 @@ def run_batch(
                 break
             if n_alive < _COMPACT_BELOW * alive.size:  # drop finished rows in one go
                 keep = np.flatnonzero(alive)
-                active, alive, initial_mm = active[keep], alive[keep], initial_mm[keep]
+                active, alive = active[keep], alive[keep]
+                initial_mm, initial_rad = initial_mm[keep], initial_rad[keep]
                 B, Tg, Xe, R, M = (be.take(p, keep) for p in (B, Tg, Xe, R, M))
                 Xt = None if Xt is None else be.take(Xt, keep)
             if corrector is None:
@@ -209,6 +215,21 @@ def run_batch(
                 C = np.broadcast_to(np.eye(4), R.shape).copy()
                 rows = np.flatnonzero(alive)
                 C[rows] = corrector.correct(active[rows], B[rows], M[rows], R[rows], moves)
+                # the motions contradict every calibration: stopped before this move is sent
+                flagged = rows[corrector.model_error[active[rows]]]
+                if flagged.size:
+                    ids = active[flagged]
+                    stop[ids] = Decision.MODEL_MISMATCH
+                    iters[ids] = moves
+                    fin_mm[ids] = mm[flagged]
+                    fin_deg[ids] = np.degrees(rad[flagged])
+                    if fin_pose is not None:
+                        fin_pose[ids] = be.dump(be.take(B, flagged))
+                    alive[flagged] = False
+                    if not alive.any():
+                        break
             B = law.next_command(B, C, be.alg)  # eq. 6
             moves += 1
+    if corrector is not None:
+        corrector.finish()  # the final robust refit of every trial's calibration
     return BatchResult(stop, iters, fin_mm, fin_deg, fin_pose, corrector)

@@ -92,7 +92,10 @@ def run_twin_batch(
         How residuals become moves (:mod:`trackloop.targeting.strategies`); the paper's loop
         with ``gain`` when omitted. A ``refine`` or ``adaptive`` strategy without noise
         figures gets the tracker's (:func:`measurement_noise`) combined with the arm's
-        repeatability. The result keeps the corrector (its final estimates) in ``corrector``.
+        repeatability. The result keeps the corrector (its final estimates, after its
+        :meth:`~trackloop.targeting.strategies.Corrector.finish`) in ``corrector``. A trial
+        whose corrector flags a model error (``corrector.model_error``) stops as
+        ``model_mismatch`` before its next move is sent, as the single-trial loop stops.
     backend : "numpy" or "compiled", optional
         Implementation of the plain paper loop (:mod:`trackloop.kernels`; default compiled
         when numba is there): one fused compiled step per move, the same random stream, stop
@@ -158,7 +161,7 @@ def run_twin_batch(
     seen_at = command.copy()  # the last command at which the tool was seen
     retreats = np.full(n, tries, dtype=np.int32)
     last_C = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()  # each trial's last move
-    initial_mm = np.zeros(0)
+    initial_mm = initial_rad = np.zeros(0)
     moves = 0
     moves_total = 0
     while active.size:
@@ -169,20 +172,27 @@ def run_twin_batch(
         R = law.residual(M, Tg, alg)  # eq. 2
         mm, rad = tf.translation_norm(R), tf.rotation_angle(R)
         if moves == 0:
-            initial_mm = mm
-        code = rule.decide(mm, rad, initial_mm, moves)
+            initial_mm, initial_rad = mm, rad
+        code = rule.decide(mm, rad, initial_mm, moves, initial_rad)
         code[~meas.valid] = Decision.NO_MEASUREMENT
         # lost from view after a move: redo that move from where the tool was seen, halved
         back = ~meas.valid & (retreats[active] > 0) & (moves > 0)
         code[back] = Decision.MOVE
         seen_at[active[meas.valid]] = command[active[meas.valid]]
         done = code != Decision.MOVE
+        decided = np.flatnonzero(done & meas.valid)  # stopped on a measurement
+        if corrector is not None and decided.size:  # the last move's pair, for the final refit
+            corrector.observe(active[decided], command[active[decided]], M[decided], R[decided])
         still = np.flatnonzero(~done & ~back)
         go = active[still]
         if corrector is None:
             C = law.correction(T_tcp_tool_est[go], R[still], gain, alg)  # eq. 5
         else:
             C = corrector.correct(go, command[go], M[still], R[still], moves)
+            flagged = corrector.model_error[go]
+            if flagged.any():  # the motions contradict every calibration: stopped, not moved
+                code[still[flagged]] = Decision.MODEL_MISMATCH
+                still, go, C = still[~flagged], go[~flagged], C[~flagged]
         last_C[go] = C
         B_before = command[go]
         command[go] = law.next_command(B_before, C, alg)  # eq. 6
@@ -223,9 +233,11 @@ def run_twin_batch(
         if progress is not None:
             progress(int(np.count_nonzero(stop)), n)
         keep = ~finished
-        active, initial_mm = active[keep], initial_mm[keep]
+        active, initial_mm, initial_rad = active[keep], initial_mm[keep], initial_rad[keep]
         moves += 1
         moves_total += int(active.size)
+    if corrector is not None:
+        corrector.finish()  # the final robust refit of every trial's calibration
     return TwinBatchResult(stop, iters, fin_mm, fin_deg, true_mm, true_deg, moves_total, corrector)
 
 

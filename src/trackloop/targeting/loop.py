@@ -236,7 +236,7 @@ class TargetingLoop:
         last_C: NDArray[np.float64] | None = None  # the move sent from there
         last_sent: NDArray[np.float64] | None = None  # the last command the robot settled at
         last_mm, last_deg = np.nan, np.nan
-        initial_mm = np.nan
+        initial_mm = initial_rad = np.nan
         moves = 0
 
         def emit(record: IterationRecord) -> None:
@@ -393,13 +393,15 @@ class TargetingLoop:
             seen: dict[str, Any] = {"T_base_tcp": B, "T_tracker_tool": M, "residual": R}
             seen |= {"residual_mm": last_mm, "residual_deg": last_deg, "measurement": meas}
             if moves == 0:
-                initial_mm = last_mm
+                initial_mm, initial_rad = last_mm, last_rad
                 if supervisor is not None:
                     try:
                         supervisor.check_start(last_mm, last_deg, moves)
                     except SafetyStop as exc:
                         return early(Decision.SAFETY_STOP, f"not started: {exc}", **seen)
-            decision = Decision(int(self.rule.decide(last_mm, last_rad, initial_mm, moves)))
+            decision = Decision(
+                int(self.rule.decide(last_mm, last_rad, initial_mm, moves, initial_rad))
+            )
             if decision is Decision.CONVERGED and supervisor is not None:
                 confirmed = self._confirm(supervisor, read_pose, measure, B, meas, M, moves)
                 if confirmed is not None:
@@ -407,6 +409,8 @@ class TargetingLoop:
                         return confirmed
                     return early(confirmed[0], confirmed[1], **seen)
             if decision is not Decision.MOVE:
+                if corrector is not None:  # the last move's pair, for the final refit
+                    corrector.observe(np.zeros(1, np.intp), B[None], M[None], R[None])
                 return stop(IterationRecord(moves, decision=decision, **seen))
             if supervisor is not None:
                 try:

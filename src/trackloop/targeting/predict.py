@@ -609,7 +609,7 @@ def closed_form(
     mm, rad = mm0, rad0
     with np.errstate(over="ignore", invalid="ignore"):
         while True:
-            code = rule.decide(mm, rad, mm0[idx], j)
+            code = rule.decide(mm, rad, mm0[idx], j, rad0[idx])
             done = code != Decision.MOVE
             if done.any():
                 ids = idx[done]
@@ -767,7 +767,7 @@ def noise_monte_carlo(
     true_mm = np.full(n, np.nan)
     true_rad = np.full(n, np.nan)
     idx = np.arange(n)
-    initial = np.zeros(0)
+    initial = initial_rad = np.zeros(0)
     j = 0
     with np.errstate(over="ignore", invalid="ignore"):
         while True:
@@ -776,8 +776,8 @@ def noise_monte_carlo(
             R_meas = law.residual(quat.compose(M, _noise_poses(rng, idx.size, noise)), Tg, QUAT)
             mm, rad = quat.translation_norm(R_meas), quat.rotation_angle(R_meas)
             if j == 0:
-                initial = mm
-            code = rule.decide(mm, rad, initial, j)
+                initial, initial_rad = mm, rad
+            code = rule.decide(mm, rad, initial, j, initial_rad)
             done = code != Decision.MOVE
             if done.any():
                 ids = idx[done]
@@ -785,7 +785,7 @@ def noise_monte_carlo(
                 true_mm[ids] = quat.translation_norm(R_true)[done]
                 true_rad[ids] = quat.rotation_angle(R_true)[done]
                 keep = np.flatnonzero(~done)
-                idx, initial = idx[keep], initial[keep]
+                idx, initial, initial_rad = idx[keep], initial[keep], initial_rad[keep]
                 B, Xt, Xe, Tg, R_meas = (p.take(keep) for p in (B, Xt, Xe, Tg, R_meas))
             if idx.size == 0:
                 break
@@ -813,7 +813,7 @@ def _noisy_corrector_runs(
     true_mm = np.full(n, np.nan)
     true_rad = np.full(n, np.nan)
     idx = np.arange(n)
-    initial = np.zeros(0)
+    initial = initial_rad = np.zeros(0)
     j = 0
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         while True:
@@ -829,8 +829,8 @@ def _noisy_corrector_runs(
             R_meas = law.residual(M_meas, Tg)
             mm, rad = tf.translation_norm(R_meas), tf.rotation_angle(R_meas)
             if j == 0:
-                initial = mm
-            code = rule.decide(mm, rad, initial, j)
+                initial, initial_rad = mm, rad
+            code = rule.decide(mm, rad, initial, j, initial_rad)
             done = code != Decision.MOVE
             if done.any():
                 ids = idx[done]
@@ -839,11 +839,23 @@ def _noisy_corrector_runs(
                 true_mm[ids] = tf.translation_norm(R_true)
                 true_rad[ids] = tf.rotation_angle(R_true)
                 keep = ~done
-                idx, initial = idx[keep], initial[keep]
+                idx, initial, initial_rad = idx[keep], initial[keep], initial_rad[keep]
                 B, Xa, Tg, M_meas, R_meas = B[keep], Xa[keep], Tg[keep], M_meas[keep], R_meas[keep]
             if idx.size == 0:
                 break
             C = corrector.correct(idx, B, M_meas, R_meas, j)
+            flagged = corrector.model_error[idx]
+            if flagged.any():  # the motions contradict every calibration: stopped, not moved
+                ids = idx[flagged]
+                R_true = law.residual(tf.compose(B[flagged], Xa[flagged]), Tg[flagged])
+                stop[ids], moves[ids] = Decision.MODEL_MISMATCH, j
+                true_mm[ids] = tf.translation_norm(R_true)
+                true_rad[ids] = tf.rotation_angle(R_true)
+                keep = ~flagged
+                idx, initial, initial_rad = idx[keep], initial[keep], initial_rad[keep]
+                B, Xa, Tg, C = B[keep], Xa[keep], Tg[keep], C[keep]
+                if idx.size == 0:
+                    break
             B = np.asarray(law.next_command(B, C))
             j += 1
     return stop, moves, true_mm, true_rad

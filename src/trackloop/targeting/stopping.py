@@ -60,17 +60,24 @@ class StopRule:
     max_iterations
         Most moves commanded (paper: 100), at most :data:`MAX_ITERATIONS` (10,000). The
         residual after the last move is still checked.
-    divergence_factor
-        Stop as diverged when the residual translation exceeds this many times the larger of
-        the initial residual and ``tol_mm``, or becomes non-finite. With ``N`` a rotation of at
-        most 60 deg the translation residual can never grow (|t_{j+1}| = 2 sin(N/2) |t_j,perp|),
-        so inside the paper's grid this rule never fires; on a robot it stops a runaway loop.
+    divergence_factor, divergence_lever_mm
+        Stop as diverged when the residual's *size* exceeds ``divergence_factor`` times the
+        larger of its initial size and the size of the thresholds, or becomes non-finite. The
+        size counts the rotation at a lever: ``mm + divergence_lever_mm · rad`` (default
+        100 mm, the length of a typical tool; 0: the translation alone), so the bound is
+        ``divergence_factor · max(initial size, tol_mm + divergence_lever_mm · tol_rad)``.
+        A move that trades a rotation for the translation its lever swings (the first move
+        through a calibration that is far off) is therefore no divergence. With ``N`` a
+        rotation of at most 60 deg neither the translation (|t_{j+1}| = 2 sin(N/2) |t_j,perp|)
+        nor the rotation of the residual can grow, so inside the paper's grid this rule never
+        fires; on a robot it stops a runaway loop.
     """
 
     tol_mm: float = 0.8
     tol_deg: float = 0.05
     max_iterations: int = 100
     divergence_factor: float = 10.0
+    divergence_lever_mm: float = 100.0
 
     def __post_init__(self) -> None:
         # numpy scalars are valid numbers; stored as plain Python float / int
@@ -81,6 +88,9 @@ class StopRule:
                 self.max_iterations, "max_iterations", minimum=0, maximum=MAX_ITERATIONS
             ),
             "divergence_factor": number(self.divergence_factor, "divergence_factor", above=1.0),
+            "divergence_lever_mm": number(
+                self.divergence_lever_mm, "divergence_lever_mm", non_negative=True
+            ),
         }
         for name, value in fields.items():
             object.__setattr__(self, name, value)  # frozen dataclass: set once, here
@@ -89,20 +99,56 @@ class StopRule:
     def tol_rad(self) -> float:
         return math.radians(self.tol_deg)
 
+    @property
+    def tol_size(self) -> float:
+        """The size of the thresholds, ``tol_mm + divergence_lever_mm · tol_rad`` (mm)."""
+        return self.tol_mm + self.divergence_lever_mm * self.tol_rad
+
+    def size(self, err_mm: ArrayLike, err_rad: ArrayLike) -> NDArray[np.float64]:
+        """The size of residuals for the divergence test: ``mm + divergence_lever_mm · rad``."""
+        return np.asarray(
+            np.asarray(err_mm, dtype=np.float64)
+            + self.divergence_lever_mm * np.asarray(err_rad, dtype=np.float64),
+            dtype=np.float64,
+        )
+
     def decide(
-        self, err_mm: ArrayLike, err_rad: ArrayLike, initial_mm: ArrayLike, moves: ArrayLike
+        self,
+        err_mm: ArrayLike,
+        err_rad: ArrayLike,
+        initial_mm: ArrayLike,
+        moves: ArrayLike,
+        initial_rad: ArrayLike | None = None,
     ) -> NDArray[np.int8]:
         """Decision codes (:class:`Decision`) for residuals measured after ``moves`` moves.
 
-        Vectorised: the single-trial loop and the batched engine both call it. Order: converged,
+        Vectorised: the single-trial loop and the batched engines both call it. Order: converged,
         then diverged, then the iteration cap, else move.
+
+        Parameters
+        ----------
+        err_mm, err_rad : array_like
+            The residual's translation (mm) and rotation angle (rad).
+        initial_mm, initial_rad : array_like
+            The first residual's translation (mm) and rotation angle (rad), for the divergence
+            bound. Without ``initial_rad`` the rotation is left out of both sides of the
+            divergence test (the translation-only rule of earlier versions): every caller in
+            this package passes it.
+        moves : array_like
+            Moves commanded before this measurement.
         """
         e_mm = np.asarray(err_mm, dtype=np.float64)
         e_rad = np.asarray(err_rad, dtype=np.float64)
         finite = np.isfinite(e_mm) & np.isfinite(e_rad)
         conv = finite & (e_mm < self.tol_mm) & (e_rad < self.tol_rad)
-        bound = self.divergence_factor * np.maximum(np.asarray(initial_mm), self.tol_mm)
-        div = ~conv & (~finite | (e_mm > bound))
+        if initial_rad is None:
+            size = e_mm
+            bound = self.divergence_factor * np.maximum(np.asarray(initial_mm), self.tol_mm)
+        else:
+            size = self.size(e_mm, e_rad)
+            start = self.size(initial_mm, initial_rad)
+            bound = self.divergence_factor * np.maximum(start, self.tol_size)
+        div = ~conv & (~finite | (size > bound))
         cap = ~conv & ~div & (np.asarray(moves) >= self.max_iterations)
         out = np.full(np.broadcast_shapes(e_mm.shape, e_rad.shape), Decision.MOVE, dtype=np.int8)
         out[conv] = Decision.CONVERGED

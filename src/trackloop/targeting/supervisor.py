@@ -86,6 +86,7 @@ CAPS: dict[str, float] = {
     "tol_mm": 5.0,
     "tol_deg": 5.0,
     "divergence_factor": 100.0,
+    "divergence_lever_mm": 1000.0,
     "max_iterations": 1000,
 }
 #: Lower caps: a check needs at least this much to mean anything.
@@ -250,7 +251,8 @@ class SafetyLimits:
 
 def check_rule(rule: StopRule) -> StopRule:
     """The stop rule of a clinical run within its caps (:data:`CAPS`): thresholds of at most
-    5 mm and 5°, at least one and at most 1,000 moves, a divergence factor of at most 100.
+    5 mm and 5°, at least one and at most 1,000 moves, a divergence factor of at most 100 and a
+    divergence lever of at most 1000 mm.
 
     Raises
     ------
@@ -262,7 +264,7 @@ def check_rule(rule: StopRule) -> StopRule:
     ...
     trackloop.errors.InputError: tol_mm: at most 5 (a documented cap), got 10
     """
-    for name in ("tol_mm", "tol_deg", "divergence_factor"):
+    for name in ("tol_mm", "tol_deg", "divergence_factor", "divergence_lever_mm"):
         _capped(getattr(rule, name), name)
     whole(
         rule.max_iterations,
