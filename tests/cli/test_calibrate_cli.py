@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any, cast
 
@@ -247,3 +249,65 @@ def test_calibration_file_is_not_written_on_refusal(pairs, capsys, tmp_path):
     assert sorted(os.listdir(tmp_path)) == sorted(
         ["c.json", "m.csv", "pairs.csv", "pairs.truth.json"]
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# The truth file of simulate-calibration; two runs into one --out
+# ---------------------------------------------------------------------------------------------
+
+
+def test_simulate_calibration_never_overwrites_an_unrelated_truth_file(tmp_path, capsys):
+    truth = tmp_path / "keep.truth.json"
+    truth.write_text('{"mine": 1}')
+    out = tmp_path / "keep.csv"
+    code, _, err = run_cli(["simulate-calibration", "--out", out], capsys)
+    assert code == 2
+    assert err.strip() == (
+        f"trackloop simulate-calibration: error: --out {out}: its truth file {truth} exists and "
+        "it is not a truth file of simulate-calibration; it would be overwritten: move it "
+        "away, or choose another --out"
+    )
+    assert truth.read_text() == '{"mine": 1}' and not out.exists()
+
+
+def test_simulate_calibration_replaces_only_its_own_truth_file(tmp_path, capsys):
+    out = tmp_path / "keep.csv"
+    truth = tmp_path / "keep.truth.json"
+    assert run_cli(["simulate-calibration", "--out", out, "--samples", "5"], capsys)[0] == 0
+    assert json.loads(truth.read_text())["pairs_file"] == "keep.csv"
+    code, _, err = run_cli(["simulate-calibration", "--out", out, "--seed", "3"], capsys)
+    assert code == 0 and err == ""  # its own truth: replaced with the new run's
+    assert json.loads(truth.read_text())["seed"] == 3
+    before = truth.read_bytes()
+    other = tmp_path / "keep.json"  # keep.csv and keep.json share keep.truth.json
+    code, _, err = run_cli(["simulate-calibration", "--out", other], capsys)
+    assert code == 2 and "it is the truth of keep.csv; it would be overwritten" in err
+    assert truth.read_bytes() == before and not other.exists()
+
+
+def test_a_calibration_being_written_is_neither_refused_late_nor_broken(pairs, capsys, tmp_path):
+    """calibrate's clean-up used to delete another run's temporary file (that run failed with
+    "cannot write (No such file or directory)"); now a live writer's file is left alone, and a
+    second run into the same --out is refused at once."""
+    from trackloop import atomic
+
+    path, _, _ = pairs
+    out = tmp_path / "cal.json"
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        in_progress = tmp_path / f".cal.json.{sleeper.pid}-abcdefgh.json"
+        in_progress.write_text("half")
+        code, _, err = run_cli(["calibrate", path, "--out", out], capsys)
+        assert code == 0 and err == ""
+        assert in_progress.read_text() == "half"
+    finally:
+        sleeper.kill()
+        sleeper.wait(timeout=30)
+    before = out.read_bytes()
+    with atomic.output_lock(out):
+        code, _, err = run_cli(["calibrate", path, "--out", out], capsys)
+    assert code == 2 and _one_error_line(err).endswith(
+        f"--out {out} is being written by another trackloop run (pid {os.getpid()}): wait for "
+        "it to end, or choose another --out"
+    )
+    assert out.read_bytes() == before

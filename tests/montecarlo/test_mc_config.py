@@ -256,3 +256,30 @@ def test_a_config_file_is_read_relative_to_its_folder(tmp_path: Path) -> None:
         f"{p}: inputs.calibration_error.bootstrap.calibration: no such file "
         f"{tmp_path / 'missing.json'}"
     )
+
+
+@pytest.mark.parametrize(("kind", "what"), [("folder", "a folder"), ("null", "a character device")])
+def test_a_bootstrap_calibration_that_is_not_a_file_says_what_it_is(
+    tmp_path: Path, kind: str, what: str
+) -> None:
+    import os
+    import stat
+
+    target = tmp_path / kind
+    if kind == "folder":
+        target.mkdir()
+    else:
+        try:  # a private null device (root only), never the system's
+            os.mknod(target, stat.S_IFCHR | 0o666, os.makedev(1, 3))
+        except PermissionError:
+            pytest.skip("making a device node needs root")
+    p = write_json(
+        tmp_path / "s.json",
+        {"inputs": {"calibration_error": {"bootstrap": {"calibration": str(target)}}}},
+    )
+    with pytest.raises(InputError) as err:
+        load_config(p)
+    assert str(err.value) == (
+        f"{p}: inputs.calibration_error.bootstrap.calibration: {target} is {what}, not a file: "
+        "expected a calibration file written by trackloop calibrate"
+    )

@@ -166,3 +166,171 @@ def test_a_study_where_nothing_converges_writes_its_report_quietly(tmp_path, rec
     assert all(v["nmax_deg"] is None for v in summary["variations"].values())
     assert not [w for w in recwarn if "legend" in str(w.message)]
     assert report.predicted_nmax_deg(10.0, 0.8, 0) == 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Two writers: a lock on the output, and leftovers removed only when their writer is gone
+# ---------------------------------------------------------------------------------------------
+
+_SLOW_WRITER = """
+import sys, time
+from pathlib import Path
+from trackloop import atomic
+out, ready, go = (Path(a) for a in sys.argv[1:4])
+with atomic.replace_dir(out) as tmp:
+    (tmp / "a.txt").write_text("writer", encoding="utf-8")
+    ready.write_text("", encoding="utf-8")
+    deadline = time.monotonic() + 60.0
+    while not go.exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    (tmp / "b.txt").write_text("writer", encoding="utf-8")
+"""
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait(timeout=30)
+    return proc.pid
+
+
+def test_a_live_writers_temporary_folder_is_not_cleaned_up_under_it(tmp_path):
+    """The race of two runs: the second one's clean-up used to delete the first one's folder
+    in progress, and the first failed after all its work."""
+    out, ready, go = tmp_path / "rep", tmp_path / "ready", tmp_path / "go"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SLOW_WRITER, str(out), str(ready), str(go)],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60.0
+        while not ready.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert ready.exists(), "the writer did not start"
+        assert atomic.remove_leftovers(out) == []  # the writer's folder is its work
+        with atomic.replace_dir(out) as tmp:  # another writer, ending first
+            (tmp / "a.txt").write_text("other", encoding="utf-8")
+        go.write_text("", encoding="utf-8")
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+    assert proc.returncode == 0, err
+    assert sorted(os.listdir(out)) == ["a.txt", "b.txt"]  # one whole set: the last writer's
+    assert {(out / n).read_text(encoding="utf-8") for n in os.listdir(out)} == {"writer"}
+    assert _leftovers(tmp_path, "rep") == []
+
+
+def test_leftovers_of_a_dead_writer_are_removed_and_a_live_ones_kept(tmp_path):
+    dead = _dead_pid()
+    out = tmp_path / "rep"
+    stale = [
+        tmp_path / f".rep.new-{dead}-abcdefgh",  # a folder of replace_dir
+        tmp_path / f".rep.{dead}-abcdefgh",  # a file of atomic_path
+        tmp_path / ".rep.new-abcdefgh",  # trackloop 0.1's name, without a pid
+    ]
+    stale[0].mkdir()
+    (stale[0] / "summary.json").write_text("{}", encoding="utf-8")
+    stale[1].write_text("x", encoding="utf-8")
+    stale[2].mkdir()
+    live = tmp_path / f".rep.new-{os.getpid()}-abcdefgh"
+    live.mkdir()
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        reused = tmp_path / f".rep.new-{sleeper.pid}-reusedpi"  # older than the process
+        reused.mkdir()
+        os.utime(reused, (time.time() - 3600, time.time() - 3600))
+        running = tmp_path / f".rep.new-{sleeper.pid}-runningx"
+        running.mkdir()
+        removed = atomic.remove_leftovers(out)
+    finally:
+        sleeper.kill()
+        sleeper.wait(timeout=30)
+    assert sorted(removed) == sorted([*stale, reused])
+    assert live.is_dir() and running.is_dir()
+    assert sorted(os.listdir(tmp_path)) == sorted([live.name, running.name])
+
+
+def test_a_second_run_into_a_locked_folder_is_refused_before_any_work(tmp_path, capsys):
+    out = tmp_path / "rep"
+    assert _reproduce(out, 1) == 0
+    before = {n: (out / n).read_bytes() for n in FILES}
+    capsys.readouterr()
+    cmp = tmp_path / "cmp"
+    with atomic.output_lock(out), atomic.output_lock(cmp):
+        assert (tmp_path / ".rep.lock").read_text().strip() == str(os.getpid())
+        t0 = time.perf_counter()
+        assert _reproduce(out, 2) == 2
+        err = capsys.readouterr().err
+        assert err.strip().splitlines() == [
+            f"trackloop reproduce: error: --out {out} is being written by another trackloop "
+            f"run (pid {os.getpid()}): wait for it to end, or choose another --out"
+        ]
+        assert time.perf_counter() - t0 < 5.0  # refused at once, not after the study
+        code = main(["compare", "--quick", "--preset", "simulation", "--out", str(cmp)])
+        assert code == 2 and f"--out {cmp} is being written" in capsys.readouterr().err
+    assert not cmp.exists()
+    assert {n: (out / n).read_bytes() for n in FILES} == before
+    assert _leftovers(tmp_path, "rep") == []  # the lock file is removed with the lock
+
+
+def test_a_lock_file_left_by_a_killed_run_is_taken_over(tmp_path):
+    out = tmp_path / "rep"
+    (tmp_path / ".rep.lock").write_text(f"{_dead_pid()}\n", encoding="utf-8")
+    assert _reproduce(out, 4) == 0
+    assert _seed_of_set(out) == 4
+    assert _leftovers(tmp_path, "rep") == []
+
+
+def test_a_users_file_named_like_the_lock_is_kept(tmp_path, capsys):
+    mine = tmp_path / ".rep.lock"
+    mine.write_text("my notes\n", encoding="utf-8")
+    assert _reproduce(tmp_path / "rep", 1) == 2
+    assert "is in the way (it is not a trackloop lock file)" in capsys.readouterr().err
+    assert mine.read_text(encoding="utf-8") == "my notes\n"
+
+
+def test_two_runs_into_one_folder_at_once_both_end_cleanly(tmp_path):
+    out = tmp_path / "rep"
+
+    def start(seed: int) -> subprocess.Popen[str]:
+        return subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "trackloop",
+                "reproduce",
+                "--preset",
+                "experiment",
+                "--no-alternatives",
+                "--out",
+                str(out),
+                "--seed",
+                str(seed),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+
+    procs = [start(1), start(2)]  # at once: without the lock, their writes overlap
+    try:
+        results = [(p.pid, p.wait(timeout=180), p.stderr.read() if p.stderr else "") for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=30)
+    codes = [code for _, code, _ in results]
+    for _pid, code, err in results:
+        assert "Traceback" not in err and code in (0, 2), err
+        if code == 2:
+            other = next(pid for pid, c, _ in results if c == 0)
+            assert err.strip().splitlines() == [
+                f"trackloop reproduce: error: --out {out} is being written by another "
+                f"trackloop run (pid {other}): wait for it to end, or choose another --out"
+            ]
+    assert 0 in codes
+    assert _seed_of_set(out) in {1, 2}  # one whole report
+    assert _leftovers(tmp_path, "rep") == []

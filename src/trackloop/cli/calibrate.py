@@ -15,6 +15,7 @@ import numpy as np
 
 from trackloop import __version__
 from trackloop.cli import _args
+from trackloop.cli._out import out_path
 from trackloop.errors import InputError
 
 #: Caps of ``simulate-calibration`` (documented in docs/calibration.md): samples as many as
@@ -43,9 +44,10 @@ def register(sub: Any) -> None:
     )
     p.add_argument(
         "--out",
-        type=Path,
+        type=out_path,
         required=True,
-        help="calibration JSON to write (required; not the poses or --truth file)",
+        help="calibration JSON to write (required; not the poses or --truth file; "
+        "/dev/null discards it)",
     )
     p.add_argument(
         "--method",
@@ -79,11 +81,12 @@ def register(sub: Any) -> None:
         help="record a pose-pair file from the digital twin of the lab (and its truth)",
         description="Records pose pairs from the digital twin of the lab (KUKA LWR 4+ with "
         "kinematic errors, Optotrak Certus) and writes them with a truth file "
-        "(<out stem>.truth.json) holding the true X and Y.",
+        "(<out stem>.truth.json) holding the true X and Y. An existing truth file is "
+        "replaced only if this command wrote it for the same pose-pair file name.",
     )
     s.add_argument(
         "--out",
-        type=Path,
+        type=out_path,
         required=True,
         help="pose-pair file to write, .csv or .json (required; the truth file goes beside it)",
     )
@@ -143,18 +146,31 @@ def _one_line(text: str) -> str:
     return " ".join(text.split())
 
 
+def _check_out_file(out: Path) -> None:
+    """An output file name, before any work: its folder exists, and it is a file name (or a
+    device or FIFO to write into: trackloop.atomic.check_output_file)."""
+    from trackloop.atomic import check_output_file
+
+    folder = out.parent if str(out.parent) else Path(".")
+    if not folder.is_dir():
+        raise InputError(f"--out: folder {folder} does not exist")
+    check_output_file(out, "--out")
+
+
 def run_calibrate(args: argparse.Namespace) -> int:
-    from trackloop.atomic import refuse_overwriting_inputs
+    from trackloop.atomic import output_lock, refuse_overwriting_inputs
     from trackloop.calibration import MAX_SAMPLES, calibrate, parse_method, pose_error
     from trackloop.calibration.io import read_pose_pairs, write_calibration
 
     t0 = time.perf_counter()
     method = parse_method(args.method)
     refuse_overwriting_inputs({"--out": args.out}, {"poses": args.poses, "--truth": args.truth})
-    truth = _read_truth(args.truth) if args.truth is not None else None
-    samples = read_pose_pairs(args.poses, max_samples=MAX_SAMPLES)
-    cal = calibrate(samples, method, refine=not args.no_refine, force=args.force)
-    write_calibration(args.out, cal, source=args.poses)
+    _check_out_file(args.out)
+    with output_lock(args.out):  # a second run into the same --out is refused meanwhile
+        truth = _read_truth(args.truth) if args.truth is not None else None
+        samples = read_pose_pairs(args.poses, max_samples=MAX_SAMPLES)
+        cal = calibrate(samples, method, refine=not args.no_refine, force=args.force)
+        write_calibration(args.out, cal, source=args.poses)
     d = cal.diversity
     stations = "" if d.n_stations in (None, cal.n_samples) else f" at {d.n_stations:,} stations"
     print(
@@ -223,8 +239,7 @@ def _check_simulate_args(args: argparse.Namespace) -> None:
         )
     if not args.spread_deg < 180.0:
         raise InputError(f"--spread-deg: expected below 180 degrees, got {args.spread_deg:g}")
-    if not args.out.parent.exists():
-        raise InputError(f"--out: folder {args.out.parent} does not exist")
+    _check_out_file(args.out)
     truth = _truth_path(args.out)
     if _same_file(args.out, truth):
         raise InputError(
@@ -233,15 +248,77 @@ def _check_simulate_args(args: argparse.Namespace) -> None:
         )
 
 
+#: The ``format`` of a truth file.
+TRUTH_FORMAT = "trackloop-calibration-truth"
+
+
+def _truth_pairs_name(doc: Any) -> str | None:
+    """The name of the pose-pair file a truth file was written with (its key ``pairs_file``;
+    in files of trackloop 0.1, the name of its ``config.out``); None if it is not a truth
+    file."""
+    if not isinstance(doc, dict) or doc.get("format") != TRUTH_FORMAT:
+        return None
+    name = doc.get("pairs_file")
+    if isinstance(name, str):
+        return name
+    cfg = doc.get("config")
+    out = cfg.get("out") if isinstance(cfg, dict) else None
+    return Path(out).name if isinstance(out, str) and out else None
+
+
+def _check_truth_target(out: Path, truth: Path) -> None:
+    """Refuse, before any work, to overwrite a truth file that this command did not write for
+    the same pose-pair file name (``keep.csv`` and ``keep.json`` share ``keep.truth.json``)."""
+    if not os.path.lexists(truth):
+        return
+    why = "it is not a truth file of simulate-calibration"
+    if truth.is_file():
+        try:
+            name = _truth_pairs_name(json.loads(truth.read_text(encoding="utf-8")))
+        except (OSError, UnicodeDecodeError, ValueError):
+            name = None
+        if name == out.name:
+            return
+        if name is not None:
+            why = f"it is the truth of {name}"
+    else:
+        from trackloop.atomic import describe
+
+        what = describe(truth) or "a link to nothing"
+        why = f"it is {what}"
+    raise InputError(
+        f"--out {out}: its truth file {truth} exists and {why}; it would be overwritten: "
+        "move it away, or choose another --out"
+    )
+
+
 def run_simulate_calibration(args: argparse.Namespace) -> int:
+    from trackloop.atomic import output_lock
+
+    t0 = time.perf_counter()
+    _check_simulate_args(args)
+    tpath = _truth_path(args.out)
+    # both files locked (keep.csv and keep.json share keep.truth.json), then the truth file
+    # checked under the lock, before any work
+    with output_lock(args.out), output_lock(tpath):
+        _check_truth_target(args.out, tpath)
+        samples = _simulate_and_write(args, tpath)
+    print(
+        f"trackloop {__version__} simulate-calibration: {samples.n:,} samples from the lab twin "
+        f"(seed {args.seed}, {args.frames:,} frames each)"
+    )
+    print(f"wrote {args.out} and {tpath}  (elapsed {time.perf_counter() - t0:.2f} s)")
+    return 0
+
+
+def _simulate_and_write(args: argparse.Namespace, tpath: Path) -> Any:
+    """Record the samples and write them and their truth file ``tpath``; return them."""
     from trackloop.atomic import atomic_path
     from trackloop.calibration.io import write_pose_pairs
     from trackloop.models import robot_twin as twin
     from trackloop.models.lab import build_scene
     from trackloop.studies.lab import simulate_calibration_samples
 
-    t0 = time.perf_counter()
-    _check_simulate_args(args)
     scene = build_scene()
     errors = twin.ACCURACY_PRESETS[args.errors]
     arm = twin.sample_true_robot(scene.robot, errors, np.random.default_rng([args.seed, 0, 1]))
@@ -269,20 +346,18 @@ def run_simulate_calibration(args: argparse.Namespace) -> int:
         },
     )
     truth = {
-        "format": "trackloop-calibration-truth",
+        "format": TRUTH_FORMAT,
         "version": 1,
         "trackloop_version": __version__,
         "seed": args.seed,
+        "pairs_file": args.out.name,  # which pose-pair file this is the truth of
         "config": config,
         "T_tcp_tool": np.asarray(scene.T_tcp_tool).tolist(),
         "T_basedrf_base": np.asarray(scene.T_basedrf_base).tolist(),
     }
-    tpath = _truth_path(args.out)
-    with atomic_path(tpath) as tmp:
-        tmp.write_text(json.dumps(truth, indent=2), encoding="utf-8")
-    print(
-        f"trackloop {__version__} simulate-calibration: {samples.n:,} samples from the lab twin "
-        f"(seed {args.seed}, {args.frames:,} frames each)"
-    )
-    print(f"wrote {args.out} and {tpath}  (elapsed {time.perf_counter() - t0:.2f} s)")
-    return 0
+    try:
+        with atomic_path(tpath) as tmp:
+            tmp.write_text(json.dumps(truth, indent=2), encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"{tpath}: cannot write ({exc.strerror or exc})") from None
+    return samples

@@ -10,10 +10,14 @@ from pathlib import Path
 from typing import Any
 
 from trackloop.cli import _args
+from trackloop.cli._out import out_path
 from trackloop.errors import InputError
 from trackloop.studies.config import MAX_FRAMES, MAX_REPETITIONS
 
 CHOICES = ("both", "simulation", "lab")
+#: The cap of --max-error-deg, trackloop.studies.compare.MAX_ERROR_DEG (not imported here, to
+#: keep --help quick; a test checks that the two agree).
+MAX_ERROR_DEG = 179.0
 
 #: Options of one preset only: refused with the other (argparse's default is None, so that
 #: what the user gave is known).
@@ -52,10 +56,11 @@ def register(sub: Any) -> None:
     p.add_argument("--preset", default="both", help=f"one of {', '.join(CHOICES)} (default both)")
     p.add_argument(
         "--out",
-        type=Path,
+        type=out_path,
         default=Path("trackloop-compare"),
         metavar="DIR",
-        help="output folder, replaced as a whole (default ./trackloop-compare)",
+        help="output folder, replaced as a whole; one run at a time writes it "
+        "(default ./trackloop-compare)",
     )
     p.add_argument(
         "--seed",
@@ -77,7 +82,8 @@ def register(sub: Any) -> None:
         type=_args.positive,
         default=170.0,
         metavar="DEG",
-        help="largest calibration error angle of both sweeps, below 180 (default 170)",
+        help=f"largest calibration error angle of both sweeps, at most {MAX_ERROR_DEG:g} (a "
+        "rotation by more is one by less about the opposite axis) (default 170)",
     )
     p.add_argument(
         "--max-step-mm",
@@ -224,13 +230,14 @@ def _line(label: str, s: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from trackloop.atomic import output_lock
     from trackloop.studies import compare, report
 
     cfg = build_config(args)
     started = time.perf_counter()
     out = report.check_output_dir(args.out, report_files=compare.REPORT_FILES)
     err = _args.console(stderr=True)
-    with _args.progress(err) as bar:
+    with output_lock(out), _args.progress(err) as bar:
         result = compare.run_compare(cfg, progress=_Bars(bar))
         task = bar.add_task("report: figure, report.md", total=None)
         summary = compare.write_report(result, out, time.perf_counter() - started)

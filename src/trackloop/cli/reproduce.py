@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from trackloop.cli import _args
+from trackloop.cli._out import out_path
 from trackloop.studies.config import MAX_FRAMES, MAX_REPETITIONS, MAX_TRIALS, PRESETS
 
 ALL_PRESETS = (*PRESETS, "lab")
@@ -47,10 +48,11 @@ def register(sub: Any) -> None:
     )
     p.add_argument(
         "--out",
-        type=Path,
+        type=out_path,
         default=Path("trackloop-report"),
         metavar="DIR",
-        help="output folder (default ./trackloop-report)",
+        help="output folder, replaced as a whole; one run at a time writes it "
+        "(default ./trackloop-report)",
     )
     p.add_argument(
         "--config",
@@ -173,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
     console = _args.console(stderr=True)
     if args.preset == "lab":
         return _run_lab(args, console, started)
+    from trackloop.atomic import output_lock
     from trackloop.errors import InputError
     from trackloop.studies import report
     from trackloop.studies.config import config_from_mapping, preset, read_config_file
@@ -190,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = cfg.with_(seed=args.seed)
     check_trial_count(cfg, f"{args.config}: sweeps" if args.config is not None else "study")
     out = report.check_output_dir(args.out, inputs={"--config": args.config})
-    with _args.progress(console) as bar:
+    with output_lock(out), _args.progress(console) as bar:
         task = bar.add_task(f"{cfg.preset}: trials", total=cfg.n_trials)
         study = run_study(cfg, progress=lambda done, n: bar.update(task, completed=done))
         bar.update(task, completed=cfg.n_trials)
@@ -284,6 +287,7 @@ class _LabProgress:
 
 
 def _run_lab(args: argparse.Namespace, console: Any, started: float) -> int:
+    from trackloop.atomic import output_lock
     from trackloop.models.lab import LabLayout
     from trackloop.studies import report
     from trackloop.studies.lab import LabConfig, observe_runs
@@ -305,7 +309,7 @@ def _run_lab(args: argparse.Namespace, console: Any, started: float) -> int:
         seed=0 if args.seed is None else args.seed,
     )
     out = report.check_output_dir(args.out, inputs={"--config": args.config})
-    with _args.progress(console) as bar:
+    with output_lock(out), _args.progress(console) as bar:
         watch = _LabProgress(bar)
         with observe_runs(watch):
             summary = run_and_write_lab(

@@ -474,13 +474,20 @@ def _paper(d: Any, changes: dict[str, Any]) -> None:
             raise InputError(f"paper.{key}.{exc}") from None
 
 
-def _file(value: Any, path: str, base: Path) -> Path:
+def _file(value: Any, path: str, base: Path, expected: str) -> Path:
+    """The existing regular file ``value`` names (relative to ``base``); ``expected`` says
+    what it should be, for the message where it is something else (a folder, a device)."""
     if not isinstance(value, str) or not value:
         raise InputError(f"{path}: expected a file name, got {show(value)}")
     p = Path(value)
     p = p if p.is_absolute() else base / p
     if not p.is_file():
-        raise InputError(f"{path}: no such file {p}")
+        from trackloop.atomic import describe
+
+        what = describe(p)
+        if what is None:
+            raise InputError(f"{path}: no such file {p}")
+        raise InputError(f"{path}: {p} is {what}, not a file: expected {expected}")
     return p
 
 
@@ -495,13 +502,18 @@ def _bootstrap(value: Any, path: str, base: Path) -> Bootstrap:
     from trackloop.calibration import read_calibration
 
     b = dist.table(value, path, ("calibration", "pairs", "resamples"), ("calibration",))
-    cal = _file(b["calibration"], f"{path}.calibration", base)
+    cal = _file(
+        b["calibration"],
+        f"{path}.calibration",
+        base,
+        "a calibration file written by trackloop calibrate",
+    )
     try:
         cf = read_calibration(cal)
     except InputError as exc:
         raise InputError(f"{path}.calibration: {exc}") from None
     if "pairs" in b:
-        pairs = _file(b["pairs"], f"{path}.pairs", base)
+        pairs = _file(b["pairs"], f"{path}.pairs", base, "a pose-pair file (.csv or .json)")
     else:
         if not cf.source:
             raise InputError(

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,13 @@ import numpy as np
 import pandas as pd
 
 from trackloop import __version__
-from trackloop.atomic import atomic_path, refuse_overwriting_inputs, replace_dir
+from trackloop.atomic import (
+    atomic_path,
+    describe,
+    new_dir_beside,
+    refuse_overwriting_inputs,
+    replace_dir,
+)
 from trackloop.errors import InputError
 from trackloop.studies.config import UNITS, VARIATIONS, PoseSpec, StudyConfig, Variation
 from trackloop.studies.engine import Arithmetic, run_batch
@@ -100,19 +105,33 @@ def check_output_dir(
     The report replaces ``out`` as a whole (:func:`trackloop.atomic.replace_dir`), so ``out``
     must not exist, be empty, or hold a trackloop report and nothing else: a folder with any
     other file is refused rather than deleted. ``inputs`` (option name -> path) must not be
-    ``out`` nor lie inside it (:func:`trackloop.atomic.refuse_overwriting_inputs`). Nothing is
-    created here but the missing folders above ``out``.
+    ``out`` nor lie inside it (:func:`trackloop.atomic.refuse_overwriting_inputs`), and ``out``
+    must not be the current folder or one above it (a folder cannot be exchanged with a
+    sibling while it is a process's current folder). Nothing is created here but the missing
+    folders above ``out``. The caller holds :func:`trackloop.atomic.output_lock` on ``out``
+    from here until the report is written.
 
     Raises
     ------
     InputError
-        ``out`` is a file, a folder with other content, holds an input, or the folder above it
-        cannot be created or written.
+        ``out`` is a file (or a device, ...), a folder with other content, holds an input, is
+        the current folder, or the folder above it cannot be created or written.
     """
     out = Path(out)
     refuse_overwriting_inputs({"--out": out}, inputs or {})
     if out.exists() and not out.is_dir():
-        raise InputError(f"--out: expected a folder, but {out} is a file")
+        raise InputError(f"--out: expected a folder, but {out} is {describe(out)}")
+    try:
+        here: Path | None = Path.cwd().resolve()
+    except OSError:  # the current folder was removed
+        here = None
+    if here is not None and (out.resolve() == here or out.resolve() in here.parents):
+        raise InputError(
+            f"--out: {out} is the current folder"
+            + ("" if out.resolve() == here else " or holds it")
+            + "; the report replaces its folder as a whole: name a new folder (e.g. "
+            "--out ./report)"
+        )
     if out.is_dir():
         try:
             names = sorted(os.listdir(out))
@@ -129,8 +148,7 @@ def check_output_dir(
     parent = out.parent if str(out.parent) else Path(".")
     try:
         parent.mkdir(parents=True, exist_ok=True)
-        probe = tempfile.mkdtemp(dir=parent, prefix=f".{out.name}.new-")
-        os.rmdir(probe)
+        os.rmdir(new_dir_beside(out))  # a probe: can a folder be made beside it?
     except OSError as exc:
         raise InputError(f"--out: cannot write in folder {parent}: {exc.strerror or exc}") from None
     return out
