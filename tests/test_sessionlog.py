@@ -241,3 +241,20 @@ def test_a_large_log_is_streamed_not_held(tmp_path):
     big, out = _replay_peak_mb(big_log)
     assert big - small < 60, f"replay held the log: {big - small:.0f} MB more than a small one"
     assert out.count("\n") > 24_000
+
+
+def test_replay_png_options_are_checked_before_reading(tmp_path, capsys):
+    import os
+
+    log = tmp_path / "s.jsonl"
+    _write_session(log)
+    with pytest.raises(SystemExit) as exc:  # argparse's own refusal of an option
+        main(["replay", str(log), "--png", ""])
+    assert exc.value.code == 2
+    assert "expected a file (or folder) name, got an empty string" in capsys.readouterr().err
+    fifo = tmp_path / "fig.fifo"
+    os.mkfifo(fifo)
+    assert main(["replay", str(log), "--png", str(fifo)]) == 2  # no process reads it
+    assert "no process is reading" in capsys.readouterr().err
+    assert main(["replay", str(log), "--png", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err

@@ -8,12 +8,14 @@ that line is named, and the exit code is 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import time
 from pathlib import Path
 from typing import Any
 
 from trackloop.cli import _args
+from trackloop.cli._out import out_path
 from trackloop.errors import InputError
 
 #: Longest message shown per line, characters (the whole is in the log).
@@ -33,7 +35,7 @@ def register(sub: Any) -> None:
     p.add_argument("log", type=Path, help="session log (.jsonl)")
     p.add_argument(
         "--png",
-        type=Path,
+        type=out_path,
         default=None,
         help="figure to write (default: the log's name with .png)",
     )
@@ -113,7 +115,7 @@ def _moves_done(end: dict[str, Any], commanded: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trackloop.atomic import refuse_overwriting_inputs
+    from trackloop.atomic import check_output_file, output_lock, refuse_overwriting_inputs
     from trackloop.sessionlog import SessionScan
 
     t0 = time.perf_counter()
@@ -123,7 +125,15 @@ def run(args: argparse.Namespace) -> int:
         folder = png.parent if str(png.parent) else Path(".")
         if not folder.is_dir():
             raise InputError(f"--png {png}: the folder {folder} does not exist")
+        check_output_file(png, "--png")
     scan = SessionScan(args.log)  # the header: a bad file is refused before anything is shown
+    with contextlib.ExitStack() as hold:
+        if not args.no_plot:
+            hold.enter_context(output_lock(png, "--png"))  # a FIFO opened now, or refused
+        return _replay(args, scan, png, t0)
+
+
+def _replay(args: argparse.Namespace, scan: Any, png: Path, t0: float) -> int:
     console = _args.console(markup=False)
     h = scan.header
     console.print(

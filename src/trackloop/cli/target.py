@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from trackloop.cli import _args
+from trackloop.cli._out import out_path
 
 
 def register(sub: Any) -> None:
@@ -30,7 +31,7 @@ def register(sub: Any) -> None:
     )
     p.add_argument(
         "--log",
-        type=Path,
+        type=out_path,
         default=None,
         help="session log to create (default: the config's `log`, else "
         "trackloop-session-<UTC time>.jsonl)",

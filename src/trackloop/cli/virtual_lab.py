@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from trackloop.cli import _args
+from trackloop.cli._out import out_path
 from trackloop.errors import InputError
 
 
@@ -51,7 +52,7 @@ def register(sub: Any) -> None:
     )
     p.add_argument(
         "--write-calibration",
-        type=Path,
+        type=out_path,
         default=None,
         metavar="FILE",
         help="write the calibration a user would have (X* = N^-1 X, simulated) for "
