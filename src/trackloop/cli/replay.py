@@ -121,11 +121,11 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     png = args.png if args.png is not None else args.log.with_suffix(".png")
     if not args.no_plot:
+        check_output_file(png, "--png")  # a folder, a socket, a block device: refused
         refuse_overwriting_inputs({"--png": png}, {"log": args.log})
         folder = png.parent if str(png.parent) else Path(".")
         if not folder.is_dir():
             raise InputError(f"--png {png}: the folder {folder} does not exist")
-        check_output_file(png, "--png")
     scan = SessionScan(args.log)  # the header: a bad file is refused before anything is shown
     with contextlib.ExitStack() as hold:
         if not args.no_plot:
