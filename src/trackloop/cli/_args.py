@@ -4,9 +4,11 @@ caps, the help formatter, the console and the formatting of numbers a person rea
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
-from collections.abc import Sequence
+import signal
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -74,11 +76,42 @@ def angle_deg(text: str) -> float:
 
 
 def length_mm(text: str) -> float:
-    """A length in mm, within ±1 km."""
+    """A length in mm, within ±1 km (:data:`~trackloop.validate.MAX_LENGTH_MM`)."""
     v = finite(text)
     if abs(v) > MAX_LENGTH_MM:
         raise argparse.ArgumentTypeError(
             f"expected a length within ±{MAX_LENGTH_MM:,.0f} mm, got {text!r}"
+        )
+    return v
+
+
+def length_mm_non_negative(text: str) -> float:
+    """A length in mm, in [0, 1 km]."""
+    v = finite(text)
+    if not 0.0 <= v <= MAX_LENGTH_MM:
+        raise argparse.ArgumentTypeError(
+            f"expected a number >= 0 (a length of at most {MAX_LENGTH_MM:,.0f} mm), got {text!r}"
+        )
+    return v
+
+
+def length_mm_positive(text: str) -> float:
+    """A length in mm, in (0, 1 km]."""
+    v = finite(text)
+    if not 0.0 < v <= MAX_LENGTH_MM:
+        raise argparse.ArgumentTypeError(
+            f"expected a positive number (a length of at most {MAX_LENGTH_MM:,.0f} mm), got "
+            f"{text!r}"
+        )
+    return v
+
+
+def angle_deg_non_negative(text: str) -> float:
+    """An angle in degrees, in [0, 360]."""
+    v = finite(text)
+    if not 0.0 <= v <= MAX_ANGLE_DEG:
+        raise argparse.ArgumentTypeError(
+            f"expected a number >= 0 (an angle of at most {MAX_ANGLE_DEG:g} degrees), got {text!r}"
         )
     return v
 
@@ -116,10 +149,20 @@ def vec3(text: str) -> tuple[float, float, float]:
 
 
 def axis(text: str) -> tuple[float, float, float]:
+    """A direction: three finite numbers, not all zero. One whose length overflows a float
+    (``1e308,1e308,0``) is returned divided by its largest magnitude (``1,1,0``: the same
+    direction); any other as given.
+
+    >>> axis("1e308,1e308,0"), axis("0,0,2")
+    ((1.0, 1.0, 0.0), (0.0, 0.0, 2.0))
+    """
     v = vec3(text)
-    if float(np.linalg.norm(v)) < 1e-12:
+    scale = max(abs(c) for c in v)
+    if scale < 1e-12 and math.hypot(*v) < 1e-12:
         raise argparse.ArgumentTypeError(f"expected a non-zero vector x,y,z, got {text!r}")
-    return v
+    if math.isfinite(sum(c * c for c in v)):  # the sum numpy's norm computes: no overflow
+        return v
+    return (v[0] / scale, v[1] / scale, v[2] / scale)
 
 
 def fmt_vec(v: tuple[float, ...] | np.ndarray) -> str:
@@ -144,13 +187,65 @@ def check_choice(option: str, value: str, names: Sequence[str]) -> None:
         raise InputError(f"{option}: expected one of {', '.join(names)}, got {value!r}")
 
 
+#: ASCII stand-ins of the characters trackloop prints, for a terminal that cannot show them.
+ASCII_STAND_INS = {
+    "°": " deg",
+    "±": "+/-",
+    "…": "...",
+    "—": "-",
+    "–": "-",
+    "−": "-",
+    "×": "x",
+    "·": ".",
+    "σ": "sigma ",
+    "√": "sqrt",
+    "≤": "<=",
+    "≥": ">=",
+    "≈": "~",
+    "→": "->",
+    "µ": "u",
+    "μ": "u",
+    "⁻": "^-",
+    "¹": "1",
+    "²": "2",
+    "³": "3",
+    "θ": "theta",
+}
+
+
+def ascii_text(text: str) -> str:
+    """``text`` with every character outside ASCII replaced by its stand-in
+    (:data:`ASCII_STAND_INS`), or ``?``.
+
+    >>> ascii_text("0.05°, ±360, 3×, 0.7…")
+    '0.05 deg, +/-360, 3x, 0.7...'
+    """
+    if text.isascii():
+        return text
+    return "".join(c if c.isascii() else ASCII_STAND_INS.get(c, "?") for c in text)
+
+
 def console(stderr: bool = False, markup: bool = True) -> Any:
     """A rich console that does not break lines when the output is not a terminal (a pipe, a
     file, a CI log): rich would otherwise wrap at 80 columns. ``markup=False`` for text that
-    holds device messages (``[tracker]`` must not be read as a style)."""
+    holds device messages (``[tracker]`` must not be read as a style). A closed pipe raises
+    ``BrokenPipeError`` (rich's own answer is ``SystemExit(1)``), which ``main`` turns into a
+    quiet exit 141 as for every command."""
     from rich.console import Console
 
-    c = Console(stderr=stderr, highlight=False, markup=markup)
+    class _Console(Console):
+        def on_broken_pipe(self) -> None:
+            self.quiet = True
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def render_str(self, text: str, **kwargs: Any) -> Any:
+            # an ASCII terminal: the stand-ins before rich measures the text, so that tables
+            # stay aligned (rich draws their boxes in ASCII there itself)
+            if not self.encoding.startswith("utf"):
+                text = ascii_text(text)
+            return super().render_str(text, **kwargs)
+
+    c = _Console(stderr=stderr, highlight=False, markup=markup)
     if not c.is_terminal:
         c.soft_wrap = True
     return c
@@ -167,8 +262,7 @@ def finite_or_null(obj: Any, reasons: dict[str, str], path: str = "") -> Any:
     so (``path`` in dots: ``twin.speedup``), so that the JSON written is JSON."""
     if isinstance(obj, dict):
         return {
-            k: finite_or_null(v, reasons, f"{path}.{k}" if path else str(k))
-            for k, v in obj.items()
+            k: finite_or_null(v, reasons, f"{path}.{k}" if path else str(k)) for k, v in obj.items()
         }
     if isinstance(obj, list | tuple):
         return [finite_or_null(v, reasons, f"{path}[{i}]") for i, v in enumerate(obj)]
@@ -178,11 +272,29 @@ def finite_or_null(obj: Any, reasons: dict[str, str], path: str = "") -> Any:
     return obj
 
 
+#: Magnitudes from which :func:`num` writes a fixed-point spec (``.4f``) in scientific form.
+FIXED_POINT_MAX = 1e6
+
+
 def num(x: float | None, spec: str = ".3g", none: str = "—") -> str:
-    """A number for a person: 3 significant digits by default, ``none`` for None / NaN."""
+    """A number for a person: 3 significant digits by default, ``none`` for None / NaN.
+
+    A fixed-point ``spec`` (``.4f``) keeps its digits for the values it suits and turns to the
+    scientific form (at most 5 significant digits) for those of a million or more and for those
+    it would show as zero, so that a runaway value stays short and whole:
+
+    >>> num(0.73684, ".4f"), num(3976144916313140.0, ".4f"), num(2.5e-9, ".4f"), num(0.0, ".4f")
+    ('0.7368', '3.9761e+15', '2.5000e-09', '0.0000')
+    """
     if x is None or not math.isfinite(float(x)):
         return none
-    return f"{float(x):{spec}}"
+    v = float(x)
+    if spec.endswith("f") and not any(c in spec for c in ",_"):
+        digits = spec[:-1].rsplit(".", 1)[-1] if "." in spec else "6"
+        places = int(digits) if digits.isdigit() else 6
+        if abs(v) >= FIXED_POINT_MAX or (v != 0.0 and abs(v) < 0.5 * 10.0**-places):
+            return f"{v:.{min(places, 4)}e}"
+    return f"{v:{spec}}"
 
 
 def quartiles(
@@ -214,3 +326,40 @@ def progress(console: Any) -> Any:
         console=console,
         transient=False,
     )
+
+
+class Terminated(KeyboardInterrupt):
+    """A run ended by a signal (SIGTERM, SIGINT): handled as Ctrl-C is (every ``finally`` runs,
+    every worker process is ended), exit ``128 + signum``."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def ended_by_signals(*signums: int) -> Iterator[None]:
+    """Within the block, each of ``signums`` raises :class:`Terminated` in the main thread, so
+    that the run cleans up (its worker processes first) and ``main`` exits ``128 + signum``.
+    The first signal restores the system's default action: a second one ends the process at
+    once (its workers still follow it, :mod:`trackloop.montecarlo.executors`). Outside the main
+    thread (which alone may set handlers) the block runs with the handlers as they are."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():  # only it may set handlers
+        yield
+        return
+    old = {s: signal.getsignal(s) for s in signums}
+
+    def handler(signum: int, frame: Any) -> None:
+        for s in signums:
+            signal.signal(s, signal.SIG_DFL)
+        raise Terminated(signum)
+
+    for s in signums:
+        signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)

@@ -112,7 +112,7 @@ def register(sub: Any) -> None:
     )
     cal.add_argument(
         "--error-bound-mm",
-        type=_args.non_negative,
+        type=_args.length_mm_non_negative,
         default=None,
         metavar="MM",
         help="with --error-bound-deg: its translation error (default 0)",
@@ -120,7 +120,7 @@ def register(sub: Any) -> None:
     res = p.add_argument_group("initial residual (offsets, or the two poses)")
     res.add_argument(
         "--offset-mm",
-        type=_args.non_negative,
+        type=_args.length_mm_non_negative,
         default=None,
         metavar="MM",
         help=f"distance of the start from the target, direction unknown "
@@ -152,7 +152,7 @@ def register(sub: Any) -> None:
     loop = p.add_argument_group("the loop")
     loop.add_argument(
         "--tol-mm",
-        type=_args.positive,
+        type=_args.length_mm_positive,
         default=0.8,
         metavar="MM",
         help="translation threshold of convergence",
@@ -183,14 +183,14 @@ def register(sub: Any) -> None:
     noise = p.add_argument_group("tracker noise (one measurement, after averaging)")
     noise.add_argument(
         "--noise-mm",
-        type=_args.non_negative,
+        type=_args.length_mm_non_negative,
         default=0.0,
         metavar="MM",
         help="standard deviation per axis of the tool's translation (3D RMS = √3 × this)",
     )
     noise.add_argument(
         "--noise-deg",
-        type=_args.non_negative,
+        type=_args.angle_deg_non_negative,
         default=0.0,
         metavar="DEG",
         help="standard deviation per axis of the tool's rotation vector",
@@ -493,8 +493,8 @@ def run(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     table = Table(title="trackloop predict: the loop before it runs", show_header=False)
-    table.add_column("quantity")
-    table.add_column("prediction")
+    table.add_column("quantity", overflow="fold")  # a narrow terminal: wrapped, never cut
+    table.add_column("prediction", overflow="fold")
     for name, value in _rows(p, inputs):
         table.add_row(name, value)
     console = _args.console(markup=False)

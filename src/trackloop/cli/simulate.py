@@ -78,7 +78,7 @@ def register(sub: Any) -> None:
         )
     p.add_argument(
         "--tol-mm",
-        type=_args.positive,
+        type=_args.length_mm_positive,
         default=0.8,
         metavar="MM",
         help="translation threshold of convergence (default 0.8)",
@@ -196,7 +196,8 @@ def run(args: argparse.Namespace) -> int:
 
     table = Table(title="trackloop simulate: iterations of eq. 8")
     for col in ("moves", "residual mm", "residual deg", "decision"):
-        table.add_column(col, justify="right" if col != "decision" else "left")
+        # fold: a narrow terminal wraps a number onto two lines, never cuts it to "100.00…"
+        table.add_column(col, justify="right" if col != "decision" else "left", overflow="fold")
     records = result.records
     skip = (TABLE_ROWS // 2, len(records) - TABLE_ROWS // 2) if len(records) > TABLE_ROWS else None
     for i, rec in enumerate(records):
@@ -213,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
     console = _args.console()
     console.print(table)
     if math.isfinite(result.final_mm) and math.isfinite(result.final_deg):
-        where = f"{result.final_mm:.4f} mm, {result.final_deg:.5f} deg"
+        where = f"{_args.num(result.final_mm, '.4f')} mm, {_args.num(result.final_deg, '.5f')} deg"
     else:
         where = _why_missing(result)
     console.print(

@@ -3,12 +3,18 @@
 Parses the options, loads the config (:func:`trackloop.montecarlo.load_config`), picks the
 executor, runs :func:`trackloop.montecarlo.run_study` with a progress bar on stderr, and prints
 what the summary says. docs/monte-carlo.md describes the config, the outputs and the clusters.
+
+Exit codes: 0 done; 2 a bad option or config (one line, nothing run); 7 an output that could
+not be written (a full disk: the chunks written are kept whole, a rerun resumes); 130 Ctrl-C /
+SIGINT, 143 SIGTERM: the run ends with every process it started (the workers, the forkserver,
+a LocalCluster), the finished chunks are kept and a rerun resumes. A ``kill -9`` leaves no
+process behind either: the workers end with the study's process.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +47,9 @@ def register(sub: Any) -> None:
         "noise, true arm, frames, strategy and thresholds from the distributions of --config, "
         "run the trials through the lab twin or the paper's model in chunks, keep every row "
         "(Parquet per chunk in --out/chunks) and summarise them in --out/summary.json. A rerun "
-        "with the same --out computes only the chunks it lacks.",
+        "with the same --out computes only the chunks it lacks. Exit 0: done; 2: bad option or "
+        "config; 7: an output could not be written (a full disk; what was written is kept); "
+        "130: Ctrl-C / SIGINT; 143: SIGTERM (the run ends with every process it started).",
     )
     p.add_argument(
         "--config",
@@ -82,32 +90,41 @@ def register(sub: Any) -> None:
         "--workers",
         type=_whole_at_least(1),
         metavar="N",
-        help="local worker processes; 1 runs in this process (default: every core)",
+        help="local worker processes, at most 4 per core; 1 runs in this process "
+        "(default: every core)",
     )
     where.add_argument(
         "--scheduler",
         metavar="ADDRESS",
-        help="a running Dask scheduler, e.g. tcp://host:8786 (dask-jobqueue, "
-        "dask-kubernetes, `dask scheduler`)",
+        help="a running Dask scheduler, tcp://host:port or host:port, e.g. tcp://host:8786 "
+        "(dask-jobqueue, dask-kubernetes, `dask scheduler`)",
     )
     where.add_argument(
         "--dask-local",
         type=_whole_at_least(1),
         metavar="N",
-        help="a Dask LocalCluster of N worker processes on 127.0.0.1",
+        help="a Dask LocalCluster of N worker processes on 127.0.0.1, at most 4 per core",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
 
 def executor_from_args(args: argparse.Namespace) -> Any:
+    """The executor the options name, each checked first (one line, exit 2): the address form
+    of ``--scheduler``, the cap of ``--workers`` / ``--dask-local``."""
     from trackloop.montecarlo import DaskExecutor, InProcess, LocalProcesses
+    from trackloop.montecarlo.executors import (
+        check_local_workers,
+        check_scheduler_address,
+        cores,
+    )
 
     if args.scheduler is not None:
-        return DaskExecutor(address=args.scheduler)
+        return DaskExecutor(address=check_scheduler_address(args.scheduler, "--scheduler"))
     if args.dask_local is not None:
-        return DaskExecutor(local_workers=args.dask_local)
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+        return DaskExecutor(local_workers=check_local_workers(args.dask_local, "--dask-local"))
+    given = args.workers
+    workers = cores() if given is None else check_local_workers(given, "--workers")
     return InProcess() if workers == 1 else LocalProcesses(workers)
 
 
@@ -183,7 +200,7 @@ def report(summary: dict[str, Any], out: Path, computed: int, reused: int) -> No
 
     table = Table(title=f"P(converged within k moves), {level} interval")
     for col in ("k", "P", "interval", "successes / n"):
-        table.add_column(col, justify="right")
+        table.add_column(col, justify="right", overflow="fold")  # wrapped, never cut
     for r in rows:
         if r["k"] in ks:
             table.add_row(
@@ -272,15 +289,17 @@ def run(args: argparse.Namespace) -> int:
     executor = executor_from_args(args)
     bar = _Bar(enabled=not args.no_progress)
     try:
-        result = run_study(
-            cfg,
-            args.out,
-            trials=args.trials,
-            target_width=args.target_width,
-            success_k=args.success_k,
-            executor=executor,
-            progress=bar,
-        )
+        # SIGTERM and SIGINT end the run as Ctrl-C does: every process it started with it
+        with _args.ended_by_signals(signal.SIGTERM, signal.SIGINT):
+            result = run_study(
+                cfg,
+                args.out,
+                trials=args.trials,
+                target_width=args.target_width,
+                success_k=args.success_k,
+                executor=executor,
+                progress=bar,
+            )
     except KeyboardInterrupt:
         bar.close()
         _args.console(stderr=True).print(

@@ -3,7 +3,9 @@ whether they are valid, the first thing to run on a new set-up.
 
 Exit codes: 0 when ``--count`` valid frames arrived; 1 when some valid frames, but fewer, arrived
 before ``--timeout``; 3 when none did (nothing at all, only invalid frames, or no connection:
-an unreachable host or a refused port is reported in one line, exit 3); 2 for bad arguments.
+an unreachable host or a refused port is reported in one line, exit 3); 2 for bad arguments,
+before any connection: a ``--host`` that is not a host name or an IP address (a newline, a
+space, a URL), a ``--tool`` that is not 1 to :data:`MAX_TOOL_CHARS` printable ASCII characters.
 """
 
 from __future__ import annotations
@@ -52,9 +54,33 @@ def _timeout(text: str) -> float:
     return v
 
 
+#: Longest ``--tool`` name, characters (a documented cap). OpenIGTLink's header holds 20 bytes of
+#: a device name; a longer name arrives whole only in a version 2 message's ``IGTL_DEVICE_NAME``
+#: metadata (PLUS and Slicer send it so), which the link matches (``IgtlTracker._match``). PLUS's
+#: ``<From>To<To>`` names and Slicer's node names are far shorter than this cap: a longer
+#: argument is a mistake (a path, a pose pasted in the wrong place).
+MAX_TOOL_CHARS = 64
+
+
 def _name(text: str) -> str:
     if not text or not (text.isascii() and text.isprintable()):
         raise argparse.ArgumentTypeError(f"expected a printable ASCII device name, got {text!r}")
+    if len(text) > MAX_TOOL_CHARS:
+        raise argparse.ArgumentTypeError(
+            f"expected a device name of at most {MAX_TOOL_CHARS} characters (names over 20 "
+            f"arrive whole only in OpenIGTLink v2 metadata), got {len(text)} characters: "
+            f"{text[:24]!r}..."
+        )
+    return text
+
+
+def _host(text: str) -> str:
+    from trackloop.hardware.hosts import is_host
+
+    if not is_host(text):
+        raise argparse.ArgumentTypeError(
+            f"expected a host name (letters, digits, '-', '_', '.') or an IP address, got {text!r}"
+        )
     return text
 
 
@@ -66,12 +92,18 @@ def register(sub: Any) -> None:
         "does, reads new frames of the tool until --count valid ones arrived or --timeout "
         "passed, and prints each: device, valid (and why not), the 4x4 pose (mm) and the "
         "tracker timestamp. Exit 0: all valid frames arrived; 1: some, but fewer; 3: none "
-        "(or no connection); 2: bad arguments. See docs/tracker-link.md.",
+        "(or no connection); 2: bad arguments (nothing connected). See docs/tracker-link.md.",
     )
-    p.add_argument("--host", default="127.0.0.1", help="server address")
+    p.add_argument(
+        "--host", type=_host, default="127.0.0.1", help="server address: a host name or an IP"
+    )
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="server port")
     p.add_argument(
-        "--tool", type=_name, default=DEFAULT_TOOL, metavar="NAME", help="transform (device) name"
+        "--tool",
+        type=_name,
+        default=DEFAULT_TOOL,
+        metavar="NAME",
+        help=f"transform (device) name, 1 to {MAX_TOOL_CHARS} printable ASCII characters",
     )
     p.add_argument("--count", type=_count, default=10, metavar="K", help="valid frames to read")
     p.add_argument(

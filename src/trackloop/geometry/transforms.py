@@ -60,17 +60,26 @@ def unit_vector(v: ArrayLike, name: str = "axis") -> Array:
     InputError
         If ``v`` is not a finite 3-vector of non-zero length.
 
+    A vector whose length overflows a float (``[1e308, 1e308, 0]``) is divided by its largest
+    magnitude first: the same direction, no overflow.
+
     >>> unit_vector([0.0, 0.0, 2.0]).tolist()
     [0.0, 0.0, 1.0]
+    >>> unit_vector([1e308, 1e308, 0.0]).round(12).tolist()
+    [0.707106781187, 0.707106781187, 0.0]
     """
     a = np.asarray(v, dtype=np.float64)
     if a.shape[-1:] != (3,):
         raise InputError(f"{name}: expected 3 components x,y,z, got shape {a.shape}")
     if not np.all(np.isfinite(a)):
         raise InputError(f"{name}: expected finite numbers, got {a.tolist()}")
-    n = np.linalg.norm(a, axis=-1, keepdims=True)
+    with np.errstate(over="ignore"):
+        n = np.linalg.norm(a, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(n)):  # a length beyond a float: scale by the largest magnitude
+        a = a / np.max(np.abs(a), axis=-1, keepdims=True)
+        n = np.linalg.norm(a, axis=-1, keepdims=True)
     if np.any(n < 1e-12):
-        raise InputError(f"{name}: expected a non-zero vector, got {a.tolist()}")
+        raise InputError(f"{name}: expected a non-zero vector, got {np.asarray(v).tolist()}")
     return np.asarray(a / n, dtype=np.float64)
 
 

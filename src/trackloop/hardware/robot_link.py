@@ -59,6 +59,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from trackloop.errors import InputError, RobotError, Unreachable
+from trackloop.hardware.hosts import check_host
 from trackloop.hardware.igtl import (
     STATUS_CODES,
     ConnectionClosed,
@@ -261,8 +262,7 @@ class RobotLinkConfig:
     heartbeat_s: float = 0.25
 
     def __post_init__(self) -> None:
-        if not isinstance(self.host, str) or not self.host.strip():
-            raise InputError(f"host: expected a host name or address, got {self.host!r}")
+        check_host(self.host, "host")  # printable, no spaces: a name or an IP address
         if not is_whole(self.port) or not 1 <= int(self.port) <= 65535:
             raise InputError(f"port: expected a port number 1-65535, got {self.port!r}")
         values = {

@@ -70,6 +70,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from trackloop.errors import InputError, NoMeasurement, NotRigidError
 from trackloop.geometry import transforms as tf
+from trackloop.hardware.hosts import check_host
 from trackloop.hardware.igtl import (
     Header,
     IgtlError,
@@ -361,8 +362,7 @@ class TrackerLinkConfig:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        if not isinstance(self.host, str) or not self.host.strip():
-            raise InputError(f"host: expected a host name or address, got {self.host!r}")
+        check_host(self.host, "host")  # printable, no spaces: a name or an IP address
         set_(self, "port", _int(self.port, "port", 1, 65535))
         set_(self, "tool", _name(self.tool, "tool", optional=False))
         set_(self, "target", _name(self.target, "target", optional=True))

@@ -42,6 +42,7 @@ from trackloop.calibration.handeye import Calibration, Method, MotionDiversity, 
 from trackloop.calibration.io import calibration_to_json
 from trackloop.errors import InputError
 from trackloop.geometry import transforms as tf
+from trackloop.hardware.hosts import check_host
 from trackloop.hardware.igtl import Message, Request, encode_status, encode_transform
 from trackloop.hardware.robot_link import DEFAULT_ROBOT_PORT
 from trackloop.hardware.robot_server import RobotServer
@@ -327,8 +328,7 @@ class VirtualLabConfig:
     }
 
     def __post_init__(self) -> None:
-        if not isinstance(self.host, str) or not self.host.strip():
-            raise InputError(f"host: expected an address to listen on, got {_show(self.host)}")
+        check_host(self.host, "host")  # the address to listen on: a name or an IP address
         for name, cls in self._SECTIONS.items():
             if not isinstance(getattr(self, name), cls):
                 raise InputError(f"{name}: expected a {cls.__name__}")

@@ -469,7 +469,11 @@ def parse_direction(value: Any, path: str) -> Direction:
     ):
         raise InputError(f"{path}: expected {expected}, got {show(value)}")
     a = np.asarray(value, dtype=np.float64)
-    n = float(np.linalg.norm(a))
+    with np.errstate(over="ignore"):
+        n = float(np.linalg.norm(a))
+    if not math.isfinite(n):  # a length beyond a float: scale by the largest magnitude first
+        a = a / float(np.max(np.abs(a)))
+        n = float(np.linalg.norm(a))
     if n < 1e-12:
         raise InputError(f"{path}: expected a non-zero vector [x, y, z], got {show(value)}")
     u = a / n

@@ -13,13 +13,28 @@ not depend on the executor (:mod:`trackloop.montecarlo.trials`).
 - :class:`DaskExecutor` -- a ``distributed`` scheduler at an address (an existing cluster:
   dask-jobqueue, dask-kubernetes, ``dask scheduler``), or a ``LocalCluster`` of worker
   processes bound to 127.0.0.1 with no dashboard.
+
+Local worker processes are capped at :data:`MAX_WORKERS_PER_CORE` per core
+(:func:`max_local_workers`), and none outlives the study's process: closing the generator with
+chunks still running (an early stop, an error, Ctrl-C, SIGTERM) ends the workers at once instead
+of waiting for their chunks, and each worker of :class:`LocalProcesses` ends itself as soon as
+the process that started the study is gone, even by ``kill -9`` (a thread of the worker waits on
+a pidfd of that process; its parent is the forkserver, which lives as long as its workers, so
+``PR_SET_PDEATHSIG`` would not do). The forkserver and multiprocessing's resource tracker then
+end by themselves. Dask's worker processes end with their nanny's process by ``distributed``'s
+own means.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
+import select
+import signal
+import threading
+import time
 import uuid
 from collections.abc import Generator, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -32,6 +47,41 @@ from trackloop.montecarlo.trials import ChunkOutput, Plan, run_chunk
 #: Seconds to wait for a Dask scheduler, and for a cluster to close.
 DASK_CONNECT_TIMEOUT_S = 30.0
 DASK_CLOSE_TIMEOUT_S = 20.0
+#: Seconds to wait for a cluster to close after an error or an interruption (its worker
+#: processes end with this process anyway).
+DASK_ABORT_TIMEOUT_S = 3.0
+#: Largest number of local worker processes per core (a documented cap).
+MAX_WORKERS_PER_CORE = 4
+#: Seconds a terminated worker process gets before it is killed.
+WORKER_TERMINATE_S = 2.0
+
+
+def cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def max_local_workers() -> int:
+    """The cap on local worker processes: :data:`MAX_WORKERS_PER_CORE` per core."""
+    return MAX_WORKERS_PER_CORE * cores()
+
+
+def check_local_workers(value: object, option: str) -> int:
+    """``value`` as a worker count in ``1..max_local_workers()``, or :class:`InputError`
+    naming ``option``, the cores and the cap."""
+    from trackloop.validate import whole
+
+    n = whole(value, option, minimum=1)
+    cap = max_local_workers()
+    if n > cap:
+        raise InputError(
+            f"{option} {n}: {n:,} worker processes for {cores()} cores (the cap is "
+            f"{MAX_WORKERS_PER_CORE} per core); at most {cap:,}"
+        )
+    return n
 
 
 class Executor:
@@ -65,9 +115,48 @@ class InProcess(Executor):
 _WORKER: dict[str, Plan] = {}
 
 
-def _set_plan(plan: Plan) -> None:
-    """Worker initializer: keep the plan, and run the compiled kernels on one thread (the
-    workers already use every core)."""
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # pragma: no cover - another user's process: the pid was reused
+        return False
+    return True
+
+
+def follow_parent(pid: int) -> None:
+    """End this process (``os._exit``) as soon as process ``pid`` (the study's) is gone, from a
+    daemon thread: it waits on a pidfd of ``pid`` where the system has them (Linux 5.3), else
+    polls every 0.2 s."""
+    try:
+        fd: int | None = os.pidfd_open(pid)
+    except ProcessLookupError:
+        os._exit(1)
+    except (AttributeError, OSError):  # pragma: no cover - no pidfd here
+        fd = None
+
+    def watch() -> None:
+        if fd is not None:
+            with contextlib.suppress(OSError, ValueError):
+                select.select([fd], [], [])  # readable once the process has ended
+        else:  # pragma: no cover - no pidfd here
+            while _alive(pid):
+                time.sleep(0.2)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="trackloop-follow-parent", daemon=True).start()
+
+
+def _set_plan(plan: Plan, parent: int | None = None) -> None:
+    """Worker initializer: end with the study's process ``parent``, leave Ctrl-C to it (a
+    terminal sends SIGINT to every process of the group: the study ends its workers itself),
+    keep the plan, and run the compiled kernels on one thread (the workers already use every
+    core)."""
+    if parent is not None:
+        follow_parent(parent)
+    with contextlib.suppress(ValueError):  # not the main thread: nothing to change
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER["plan"] = plan
     try:
         import numba
@@ -90,13 +179,30 @@ def _context() -> Any:
     return multiprocessing.get_context("spawn")
 
 
+def _end_workers(pool: ProcessPoolExecutor) -> None:
+    """Terminate the worker processes of ``pool`` (killed if they do not end within
+    :data:`WORKER_TERMINATE_S`); ``pool.shutdown`` then finds them gone."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    deadline = time.monotonic() + WORKER_TERMINATE_S
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(max(0.0, deadline - time.monotonic()))
+            if p.is_alive():
+                p.kill()
+                p.join(1.0)
+
+
 class LocalProcesses(Executor):
-    """``workers`` processes of this machine (default: every core)."""
+    """``workers`` processes of this machine (default: every core; at most
+    :func:`max_local_workers`)."""
 
     name = "local processes"
 
     def __init__(self, workers: int | None = None) -> None:
-        self.workers = workers if workers is not None else (os.cpu_count() or 1)
+        self.workers = check_local_workers(workers if workers is not None else cores(), "workers")
 
     def run(self, plan: Plan, chunks: Iterable[int]) -> Generator[ChunkOutput, None, None]:
         todo = iter(chunks)
@@ -104,7 +210,7 @@ class LocalProcesses(Executor):
             max_workers=self.workers,
             mp_context=_context(),
             initializer=_set_plan,
-            initargs=(plan,),
+            initargs=(plan, os.getpid()),
         )
         pending: set[Future[ChunkOutput]] = set()
         try:
@@ -120,6 +226,8 @@ class LocalProcesses(Executor):
         finally:
             for f in pending:
                 f.cancel()
+            if any(f.running() for f in pending):  # their rows would not be used: no waiting
+                _end_workers(pool)
             pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -133,6 +241,10 @@ class DaskExecutor(Executor):
     def __init__(self, address: str | None = None, local_workers: int | None = None) -> None:
         if (address is None) == (local_workers is None):
             raise InputError("dask: expected a scheduler address or a local worker count")
+        if address is not None:
+            check_scheduler_address(address, "address")
+        if local_workers is not None:
+            local_workers = check_local_workers(local_workers, "local_workers")
         self.address = address
         self.local_workers = local_workers
         self.client: Any = None
@@ -207,15 +319,37 @@ class DaskExecutor(Executor):
             if live:
                 client.cancel(list(live))
 
-    def _close_cluster(self) -> None:
+    def _close_cluster(self, timeout: float = DASK_CLOSE_TIMEOUT_S) -> None:
         if self.cluster is not None:
-            self.cluster.close(timeout=DASK_CLOSE_TIMEOUT_S)
-            self.cluster = None
+            cluster, self.cluster = self.cluster, None
+            cluster.close(timeout=timeout)
 
     def __exit__(self, *exc: object) -> None:
+        failed = exc[0] is not None  # an error or an interruption: close quickly
+        timeout = DASK_ABORT_TIMEOUT_S if failed else DASK_CLOSE_TIMEOUT_S
         try:
             if self.client is not None:
-                self.client.close(timeout=DASK_CLOSE_TIMEOUT_S)
-                self.client = None
+                client, self.client = self.client, None
+                if failed:
+                    with contextlib.suppress(Exception):
+                        client.close(timeout=timeout)
+                else:
+                    client.close(timeout=timeout)
         finally:
-            self._close_cluster()
+            if failed:
+                with contextlib.suppress(Exception):
+                    self._close_cluster(timeout)
+            else:
+                self._close_cluster(timeout)
+
+
+def check_scheduler_address(address: object, option: str) -> str:
+    """A Dask scheduler address, ``tcp://host:port`` or ``host:port``, or :class:`InputError`
+    naming ``option`` (checked before Dask sees it: Dask answers ``http://...`` or a bare word
+    with a ``ValueError``)."""
+    from trackloop.hardware.hosts import split_address
+
+    if not isinstance(address, str):
+        raise InputError(f"{option}: expected tcp://host:port or host:port, got {address!r}")
+    split_address(address, option, schemes=("tcp",))
+    return address

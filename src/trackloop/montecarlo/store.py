@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
 import tempfile
@@ -102,15 +103,55 @@ def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix: d}
 
 
+_NONE = object()  # a key one side lacks
+
+
+def same_value(a: Any, b: Any) -> bool:
+    """Whether two settings are the same value, whatever their text or type: a tuple and a list
+    of the same items, an int and a float (or a numpy number) of the same value, two NaN.
+
+    >>> same_value((0.0, 0.0, 100), [0, 0, 100.0]), same_value(1, True), same_value(0.1, 0.2)
+    (True, False, False)
+    """
+    if isinstance(a, np.ndarray):
+        a = a.tolist()
+    if isinstance(b, np.ndarray):
+        b = b.tolist()
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same_value(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        return len(a) == len(b) and all(same_value(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, bool | np.bool_) or isinstance(b, bool | np.bool_):
+        return type(a) is type(b) and bool(a) == bool(b)
+    if isinstance(a, int | float | np.number) and isinstance(b, int | float | np.number):
+        if isinstance(a, int | np.integer) and isinstance(b, int | np.integer):
+            return int(a) == int(b)  # exact, whatever their size
+        try:
+            x, y = float(a), float(b)
+        except OverflowError:  # a whole number beyond any float: not the float beside it
+            return False
+        return x == y or (math.isnan(x) and math.isnan(y))
+    try:
+        return bool(a == b)
+    except (TypeError, ValueError):  # pragma: no cover - values a config does not hold
+        return False
+
+
 def config_difference(mine: dict[str, Any], theirs: dict[str, Any], limit: int = 3) -> str:
-    """``inputs.tol_mm.value: 0.5 here, 0.8 there`` for the first differing keys."""
+    """``study.seed: 12 here, 11 there`` for the first ``limit`` settings that differ in value
+    (:func:`same_value`: the text or type of a value is no difference); settings both sides
+    give come first, then those only one side gives (``(none)`` on the other)."""
     a, b = _flatten(mine), _flatten(theirs)
     keys = sorted(set(a) | set(b))
-    diffs = [
-        f"{k}: {show(a.get(k, '(none)'), 30)} here, {show(b.get(k, '(none)'), 30)} there"
-        for k in keys
-        if a.get(k) != b.get(k)
-    ]
+    changed = [k for k in keys if not same_value(a.get(k, _NONE), b.get(k, _NONE))]
+    changed.sort(key=lambda k: k not in a or k not in b)  # stable: by key within each group
+
+    def side(d: dict[str, Any], k: str) -> str:
+        return show(d[k], 30) if k in d else "(none)"
+
+    diffs = [f"{k}: {side(a, k)} here, {side(b, k)} there" for k in changed]
+    if not diffs:
+        return "the settings are the same value for value; the folder was made by another version"
     more = f" and {len(diffs) - limit} more" if len(diffs) > limit else ""
     return "; ".join(diffs[:limit]) + more
 

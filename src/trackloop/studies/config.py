@@ -91,7 +91,11 @@ def _vec3(v: Any, name: str) -> tuple[float, float, float]:
 
 def _axis(v: Any, name: str) -> tuple[float, float, float]:
     a = np.asarray(_vec3(v, name))
-    n = float(np.linalg.norm(a))
+    with np.errstate(over="ignore"):
+        n = float(np.linalg.norm(a))
+    if not math.isfinite(n):  # a length beyond a float: scale by the largest magnitude first
+        a = a / float(np.max(np.abs(a)))
+        n = float(np.linalg.norm(a))
     if n < 1e-12:
         raise InputError(f"{name}: expected a non-zero vector [x, y, z], got {show(v)}")
     u = a / n
@@ -456,11 +460,15 @@ def read_config_file(path: Any) -> Any:
     Raises
     ------
     InputError
-        Unreadable file, not UTF-8, a syntax error (with its line) or a key given twice.
+        Unreadable file, not UTF-8, a syntax error (with its line), a key given twice, or a
+        whole number beyond the range of a float (with its key and line,
+        :mod:`trackloop.jsontext`).
     """
     import json
     import tomllib
     from pathlib import Path
+
+    from trackloop import jsontext
 
     p = Path(path)
     suffix = p.suffix.lower()
@@ -479,11 +487,16 @@ def read_config_file(path: Any) -> Any:
         ) from None
     if suffix == ".toml":
         try:
-            return tomllib.loads(text)  # refuses a key given twice itself
+            data = tomllib.loads(text)  # refuses a key given twice itself
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"--config: {p}: not valid TOML ({exc})") from None
+        except RecursionError:
+            raise InputError(f"--config: {p}: not valid TOML (nested too deeply)") from None
+        except ValueError as exc:  # a whole number Python refuses to convert
+            raise jsontext.refuse_unconvertible(text, f"--config: {p}", exc) from None
+        return jsontext.check_whole_numbers(data, text, f"--config: {p}")
     try:
-        data = json.loads(text, object_pairs_hook=_pairs)
+        data = jsontext.loads(text, f"--config: {p}", object_pairs_hook=_pairs)
     except json.JSONDecodeError as exc:
         raise InputError(f"--config: {p}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
     except RecursionError:
