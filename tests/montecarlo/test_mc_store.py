@@ -62,7 +62,7 @@ def test_a_second_writer_is_refused(tmp_path: Path) -> None:
     cfg = config_from_mapping(lab_mapping(trials=40))
     with (
         StudyStore(tmp_path / "out", cfg),
-        pytest.raises(InputError, match="another trackloop study is writing"),
+        pytest.raises(InputError, match=r"is being written by another trackloop run \(pid \d+\)"),
     ):
         StudyStore(tmp_path / "out", cfg)
     StudyStore(tmp_path / "out", cfg).close()  # free again once the first one closed

@@ -41,7 +41,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from trackloop import __version__
-from trackloop.atomic import fsync_dir
+from trackloop.atomic import acquire_lock, fsync_dir
 from trackloop.errors import InputError
 from trackloop.montecarlo.config import MonteCarloConfig
 from trackloop.montecarlo.distributions import show
@@ -257,22 +257,9 @@ class StudyStore:
         return doc
 
     def _lock(self) -> None:
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - not POSIX: no lock
-            return
-        fd = os.open(self.out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            raise InputError(
-                f"--out: another trackloop study is writing to {self.out} (its lock is held); "
-                "wait for it, or choose another folder"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        self._lock_fd = fd
+        """The folder's lock, for the whole run (:func:`trackloop.atomic.acquire_lock`: the
+        same flock every output of trackloop takes; a second run is refused naming this one)."""
+        self._lock_fd = acquire_lock(self.out / LOCK, self.out)
 
     def _reconcile(self) -> None:
         """Chunk files on disk are the truth: list those the manifest missed, drop entries
