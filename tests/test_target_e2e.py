@@ -325,3 +325,32 @@ def test_a_full_disk_stops_the_run_with_its_own_exit_code(tmp_path: Path) -> Non
     assert sum(1 for e in s.events if e["what"] == "sent") <= sum(
         1 for it in s.iterations if it["decision"] == "move"
     )
+
+
+def test_sigterm_mid_move_stops_the_arm_and_ends_the_log(tmp_path: Path) -> None:
+    """A supervisor process (systemd, a test harness) ends the run with SIGTERM: handled as
+    Ctrl-C is, exit 143, outcome `terminated` in the log."""
+    lab = start_lab(tmp_path, move_s=1.5)
+    try:
+        cfg = target_config(lab, name="term.toml")
+        cfg.write_text(cfg.read_text() + "[loop]\ntol_mm = 1e-6\n", encoding="utf-8")
+        proc = subprocess.Popen(
+            [*TRACKLOOP, "target", "--config", str(cfg)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        log = tmp_path / "term.toml.jsonl"
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and (
+            not log.exists() or b'"what":"ack"' not in log.read_bytes()
+        ):
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        lab.stop()
+    assert proc.returncode == 143, out + err
+    s = read_session(log)
+    assert s.end is not None and s.end["outcome"] == "terminated" and s.end["exit_code"] == 143
+    assert "stop_sent" in [e["what"] for e in s.events]

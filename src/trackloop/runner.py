@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import signal
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
@@ -54,6 +55,7 @@ class Outcome(Enum):
     ROBOT_ERROR = ("robot error", 6)
     LOG_FAILED = ("session log failed", 7)
     INTERRUPTED = ("interrupted", 130)
+    TERMINATED = ("terminated", 143)
 
     @property
     def label(self) -> str:
@@ -591,11 +593,14 @@ def run_target(
             with contextlib.suppress(LogWriteError):
                 log.end(Outcome.LOG_FAILED.label, Outcome.LOG_FAILED.exit_code, message=message)
             return RunResult(Outcome.LOG_FAILED, message, None, log_path)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:  # Ctrl-C, or a signal the CLI turned into one
+            term = getattr(exc, "signum", None) == signal.SIGTERM
+            why = "ended by SIGTERM" if term else "the operator pressed Ctrl-C"
             stop_now = getattr(robot_link, "stop_now", None)
             if callable(stop_now):  # a move may be in flight: the arm stops where it is
-                stop_now("the operator pressed Ctrl-C")
-            finish(Outcome.INTERRUPTED, "interrupted (Ctrl-C): no further command sent", None)
+                stop_now(why)
+            outcome = Outcome.TERMINATED if term else Outcome.INTERRUPTED
+            finish(outcome, f"{outcome.label} ({why}): no further command sent", None)
             raise
         finally:
             close_links()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from pathlib import Path
@@ -21,7 +22,8 @@ def register(sub: Any) -> None:
         "trackloop virtual-lab) and the robot, runs the loop with the safety supervisor in "
         "front of every command, shows each iteration and writes the session log. Exit codes: "
         "0 reached (or dry run), 2 bad input, 3 tracking lost, 4 not converged, 5 stopped by "
-        "safety, 6 robot error, 130 interrupted. Settings: docs/target.md.",
+        "safety, 6 robot error, 7 session log failed, 130 interrupted, 143 terminated. "
+        "Settings: docs/target.md.",
     )
     p.add_argument("--config", type=Path, required=True, help="TOML or JSON run settings")
     p.add_argument(
@@ -62,8 +64,15 @@ def run(args: argparse.Namespace) -> int:
         f"robot {_where(cfg.robot)}" + (" (dry run: nothing is sent)" if args.dry_run else "")
     )
     try:
-        res = run_target(cfg, dry_run=args.dry_run, on_line=console.print)
-    except KeyboardInterrupt:
+        # SIGTERM ends the run as Ctrl-C does: a STOP for a move in flight, the end line
+        with _args.ended_by_signals(signal.SIGTERM):
+            res = run_target(cfg, dry_run=args.dry_run, on_line=console.print)
+    except KeyboardInterrupt as exc:
+        if getattr(exc, "signum", None) == signal.SIGTERM:
+            print(
+                "trackloop target: terminated (SIGTERM): no further command sent", file=sys.stderr
+            )
+            return Outcome.TERMINATED.exit_code
         print("trackloop target: interrupted: no further command sent", file=sys.stderr)
         return Outcome.INTERRUPTED.exit_code
     if res.first_command is not None:
