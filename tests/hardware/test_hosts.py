@@ -43,3 +43,11 @@ def test_addresses_split_into_host_and_port() -> None:
     for bad in ("tcp://h:0", "tcp://h:99999", "tcp://h:x", "udp://h:1", "h", "tcp://:1"):
         with pytest.raises(InputError, match="--scheduler: expected tcp://host:port"):
             split_address(bad, "--scheduler")
+
+
+def test_a_device_name_longer_than_the_cap_is_refused_by_the_link_config() -> None:
+    from trackloop.hardware.tracker_link import MAX_NAME_CHARS, TrackerLinkConfig
+
+    TrackerLinkConfig(tool="T" * MAX_NAME_CHARS)  # 21..64: matched through v2 metadata
+    with pytest.raises(InputError, match=f"at most {MAX_NAME_CHARS} characters"):
+        TrackerLinkConfig(tool="T" * (MAX_NAME_CHARS + 1))

@@ -19,6 +19,7 @@ from trackloop.cli import _args
 from trackloop.hardware.tracker_link import (
     DEFAULT_PORT,
     DEFAULT_TOOL,
+    MAX_NAME_CHARS,
     Frame,
     IgtlTracker,
     TrackerLinkError,
@@ -54,12 +55,8 @@ def _timeout(text: str) -> float:
     return v
 
 
-#: Longest ``--tool`` name, characters (a documented cap). OpenIGTLink's header holds 20 bytes of
-#: a device name; a longer name arrives whole only in a version 2 message's ``IGTL_DEVICE_NAME``
-#: metadata (PLUS and Slicer send it so), which the link matches (``IgtlTracker._match``). PLUS's
-#: ``<From>To<To>`` names and Slicer's node names are far shorter than this cap: a longer
-#: argument is a mistake (a path, a pose pasted in the wrong place).
-MAX_TOOL_CHARS = 64
+#: Longest ``--tool`` name, characters: the tracker link's cap (a documented cap).
+MAX_TOOL_CHARS = MAX_NAME_CHARS
 
 
 def _name(text: str) -> str:

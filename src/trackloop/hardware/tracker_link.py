@@ -276,6 +276,14 @@ def averaged_measurement(
 # --------------------------------------------------------------------------------------------
 
 
+#: Longest device name, characters (a documented cap). OpenIGTLink's header holds 20 bytes of a
+#: device name; a longer name arrives whole only in a version 2 message's ``IGTL_DEVICE_NAME``
+#: metadata (PLUS and Slicer send it so), which the link matches (:meth:`IgtlTracker._match`).
+#: PLUS's ``<From>To<To>`` names and Slicer's node names are far shorter: a longer one is a
+#: mistake (a path, a pose pasted in the wrong place).
+MAX_NAME_CHARS: Final[int] = 64
+
+
 def _name(value: object, field: str, optional: bool) -> str | None:
     if value is None and optional:
         return None
@@ -284,6 +292,11 @@ def _name(value: object, field: str, optional: bool) -> str | None:
         raise InputError(f"{field}: expected {what}, got {value!r}")
     if not (value.isascii() and value.isprintable()):
         raise InputError(f"{field}: expected printable ASCII (an OpenIGTLink name), got {value!r}")
+    if len(value) > MAX_NAME_CHARS:
+        raise InputError(
+            f"{field}: expected a device name of at most {MAX_NAME_CHARS} characters, got "
+            f"{len(value)} ({value[:24]!r}...)"
+        )
     return value
 
 
