@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 import tracemalloc
 from typing import Any
@@ -161,6 +162,86 @@ def test_tracker_poses_in_metres_refused_naming_the_cause():
         r"T_tracker_basedrf in metres\?",
     ):
         calibrate(PoseSamples(B, scaled(M, 1e-3), scaled(G, 1e-3)))
+
+
+def _in_metres(s: PoseSamples) -> PoseSamples:
+    """Every translation, robot and tracker, divided by 1000: a whole file from a ROS tool."""
+    B, M, G = poses(s)
+    return PoseSamples(scaled(B, 1e-3), scaled(M, 1e-3), scaled(G, 1e-3), s.labels)
+
+
+@pytest.mark.parametrize("config", GOOD, ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items()))
+def test_a_file_entirely_in_metres_is_refused_naming_the_cause(config):
+    """Both sides in metres agree with each other (the screw check passes them) and used to
+    calibrate to an X 1000x too small in a file saying mm; only the sizes tell."""
+    _, s = twin_samples(**config)
+    spread = he._position_spread(poses(s)[0])
+    distance = float(np.median(np.linalg.norm(poses(s)[1][:, :3, 3], axis=1)))
+    opts = CalibrationOptions()
+    # good data: 10x or more above both thresholds (either alone would pass them)
+    assert spread > 10 * opts.min_motion_spread_mm and distance > 10 * opts.min_tracker_distance_mm
+    with pytest.raises(
+        ImplausibleCalibrationData,
+        match=r"^robot and tracker poses both look like metres \(a ROS tool\?\): the TCP "
+        r"positions spread (\S+) mm RMS and the tracker sees the tool DRF (\S+) mm away "
+        r"\(median\), .*refused below 5 mm and 20 mm together\); multiply every translation, "
+        r"robot and tracker, by 1000 \(expected mm\); if the data are right, force it",
+    ) as exc:
+        calibrate(_in_metres(s))
+    shown = re.search(
+        r"spread (\S+) mm RMS and the tracker sees the tool DRF (\S+) mm", exc.exconly()
+    )
+    assert shown is not None
+    assert float(shown[1]) == pytest.approx(spread / 1000, rel=1e-2)
+    assert float(shown[2]) == pytest.approx(distance / 1000, rel=1e-2)
+    assert "\n" not in str(exc.value)
+
+
+def test_metres_refusal_needs_both_sizes_small_and_can_be_forced(tmp_path):
+    _, s = twin_samples()
+    m = _in_metres(s)
+    # each condition alone lets it through: an arm that hardly moves seen from far away (a
+    # pivot about the TCP), or a near tracker seeing an arm that moves
+    calibrate(m, options=CalibrationOptions(min_motion_spread_mm=0.2))
+    calibrate(m, options=CalibrationOptions(min_tracker_distance_mm=1.0))
+    cal = calibrate(m, force=True)
+    forced = [w for w in cal.warnings if w.startswith("forced: ")]
+    assert len(forced) == 1 and "both look like metres" in forced[0]
+    assert pose_error(cal.T_tcp_tool, np.eye(4))[0] < 1.0  # X 1000x too small, as forced
+    path = cio.write_calibration(tmp_path / "cal.json", cal)
+    assert cio.read_calibration(path).calibration.warnings == cal.warnings
+
+
+def _pivot(seed: int, spread_mm: float, tracker_mm: float, n: int = 12):
+    """A calibration in mm that turns the tool about its TCP: the TCP spreads ``spread_mm``
+    RMS only, the tool DRF 60 mm from it; the tracker sees the DRF ``tracker_mm`` away
+    (60 mm: an electromagnetic field generator; 1500 mm: an optical tracker)."""
+    rng = np.random.default_rng(seed)
+    X = tf.pose_from_rotvec([0.3, -0.2, 0.1], [20.0, -35.0, 45.0])
+    Y = tf.pose_from_rotvec([0.0, 0.1, 2.5], [150.0, -80.0, -40.0])
+    home = tf.pose_from_rotvec([math.pi, 0.0, 0.0], [550.0, 0.0, 350.0])
+    B = home @ tf.pose_from_rotvec(rng.uniform(-0.45, 0.45, (n, 3)), np.zeros((n, 3)))
+    wobble = rng.normal(0.0, 1.0, (n, 3))
+    wobble -= wobble.mean(axis=0)
+    B[:, :3, 3] += wobble * spread_mm / math.sqrt(np.mean(np.sum(wobble**2, axis=1)))
+    P = Y @ B @ X
+    R_G = Rotation.from_rotvec([0.1, 2.9, 0.2]).as_matrix()
+    G = tf.make_pose(R_G, np.array([0.0, 0.0, tracker_mm]) - R_G @ P[:, :3, 3].mean(axis=0))
+    G_n = jitter(rng, np.broadcast_to(G, (n, 4, 4)), 0.02, 0.1)
+    return PoseSamples(B, jitter(rng, G @ P, 0.02, 0.1), G_n), X
+
+
+@pytest.mark.parametrize(("spread_mm", "tracker_mm"), [(4.0, 1500.0), (4.0, 60.0), (6.0, 60.0)])
+def test_small_motions_in_mm_are_not_taken_for_metres(spread_mm, tracker_mm):
+    """Just under and over the 5 mm spread, with a tracker far or an EM field generator near:
+    real (if unusual) calibrations in mm, calibrated right."""
+    s, X = _pivot(3, spread_mm, tracker_mm)
+    assert he._position_spread(poses(s)[0]) == pytest.approx(spread_mm)
+    cal = calibrate(s)
+    assert not any(w.startswith("forced") for w in cal.warnings)
+    assert pose_error(cal.T_tcp_tool, X)[0] < 1.0
+    with pytest.raises(ImplausibleCalibrationData, match="both look like metres"):
+        calibrate(_in_metres(s))
 
 
 def test_robot_poses_in_inches_named():

@@ -390,12 +390,22 @@ def test_predict_from_calibration_gives_the_spread_over_resamples(small_calibrat
     assert p.bootstrap.converged_fraction == 1.0 and p.bootstrap.moves.max == p.moves.max
     again = pr.predict_from_calibration(cal, s, res, resamples=30, samples_per_resample=4, seed=2)
     assert again.as_dict() == p.as_dict()
+    # samples built in code carry no fingerprint: matched by the residuals, and said so
+    assert p.reasons["bootstrap"].endswith("matched by the calibration's residuals alone")
 
 
 def test_bootstrap_refuses_pairs_of_another_calibration(small_calibration):
     cal, _ = small_calibration
     with pytest.raises(InputError, match="expected the 10 samples"):
         pr.bootstrap_errors(cal, pose_pairs(12, 2))
+    # the same count and labels, another recording: its bootstrap was a wrong uncertainty
+    with pytest.raises(
+        InputError,
+        match=r"^pose pairs: not those the calibration was made from: the same 10 samples and "
+        r"labels, but the calibration's residuals on them differ from those it records in 10 "
+        r"of 10 samples, .*another recording\? pass the pose-pair file",
+    ):
+        pr.bootstrap_errors(cal, pose_pairs(10, 2))
     with pytest.raises(InputError, match="bootstrap solver"):
         pr.bootstrap_errors(cal, small_calibration[1], 3, solver="lm")  # type: ignore[arg-type]
 

@@ -21,6 +21,7 @@ swapped columns, the screw invariant of the translations), runs an OpenCV closed
 (:func:`refine_calibration`) and checks the residuals against the size of the motions. Every
 threshold is a field of :class:`CalibrationOptions`; data that look wrong in a typical way
 (metres, swapped or inverted poses) raise :class:`ImplausibleCalibrationData` unless forced.
+:func:`check_pose_pairs` tells whether pose pairs given later are a calibration's own.
 
 >>> import numpy as np
 >>> from trackloop.geometry import transforms as tf
@@ -40,6 +41,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Literal, TypeAlias, get_args
@@ -61,6 +63,8 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "MAX_SAMPLES",
+    "PAIRS_RESIDUAL_TOL_DEG",
+    "PAIRS_RESIDUAL_TOL_MM",
     "Calibration",
     "CalibrationOptions",
     "DegenerateCalibration",
@@ -74,6 +78,7 @@ __all__ = [
     "assess_motion_diversity",
     "calibrate",
     "calibration_residuals",
+    "check_pose_pairs",
     "find_stations",
     "opencv_method",
     "parse_method",
@@ -116,8 +121,8 @@ class DegenerateCalibration(InputError):
 
 
 class ImplausibleCalibrationData(InputError):
-    """The pose samples look wrong in a typical way: one side in metres, the ``tcp_`` and
-    ``tool_`` columns swapped, inverted poses, a DRF that moved, rows out of sync.
+    """The pose samples look wrong in a typical way: one side or both in metres, the ``tcp_``
+    and ``tool_`` columns swapped, inverted poses, a DRF that moved, rows out of sync.
 
     The message names the likely cause. ``calibrate(..., force=True)`` (``trackloop calibrate
     --force``) accepts such data; the message is then kept in :attr:`Calibration.warnings`.
@@ -234,6 +239,17 @@ def _pose_stack(value: ArrayLike, name: str) -> Array:
     return a
 
 
+#: A fingerprint of pose-pair numbers: ``"sha256:"`` and 64 lower-case hex digits.
+_FINGERPRINT = re.compile(r"sha256:[0-9a-f]{64}")
+
+
+def _check_fingerprint(value: object, name: str) -> None:
+    if value is not None and not (isinstance(value, str) and _FINGERPRINT.fullmatch(value)):
+        raise InputError(
+            f'{name}: expected "sha256:" and 64 lower-case hex digits, or none, got {value!r}'
+        )
+
+
 @dataclass(frozen=True, eq=False)
 class PoseSamples:
     """Pose samples for calibration, one row per robot pose ``j`` (eq. 1).
@@ -250,6 +266,12 @@ class PoseSamples:
         base DRF and the tracker frame stands for it).
     labels : sequence of str, optional
         Names of the samples in messages (the ``sample`` column of a file); default "0".."n-1".
+    fingerprint : str, optional
+        ``"sha256:<64 hex digits>"``, the fingerprint of the numbers of the pose-pair file the
+        samples were read from (:func:`~trackloop.calibration.io.read_pose_pairs` sets it;
+        :func:`~trackloop.calibration.io.numbers_fingerprint` says what it covers).
+        :func:`calibrate` records it in the :class:`Calibration`, and :func:`check_pose_pairs`
+        compares it with the pairs given later. ``None`` for samples not read from a file.
 
     Shapes are checked here; rigidity is checked by :func:`calibrate` (each message names the
     sample and the pose). The arrays are stored read-only.
@@ -259,6 +281,7 @@ class PoseSamples:
     T_tracker_tool: Array
     T_tracker_basedrf: Array
     labels: tuple[str, ...] = ()
+    fingerprint: str | None = None
 
     def __post_init__(self) -> None:
         B = _pose_stack(self.T_base_tcp, "T_base_tcp")
@@ -279,6 +302,7 @@ class PoseSamples:
         labels = tuple(str(s) for s in self.labels) if self.labels else tuple(map(str, range(n)))
         if len(labels) != n:
             raise InputError(f"labels: expected {n} labels (one per sample), got {len(labels)}")
+        _check_fingerprint(self.fingerprint, "fingerprint")
         for name, arr in (("T_base_tcp", B), ("T_tracker_tool", M), ("T_tracker_basedrf", G)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -336,7 +360,7 @@ class PoseSamples:
             if fix.any():
                 arr[fix] = tf.orthonormalize(arr[fix])
             clean.append(arr)
-        return PoseSamples(clean[0], clean[1], clean[2], self.labels)
+        return PoseSamples(clean[0], clean[1], clean[2], self.labels, self.fingerprint)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -364,6 +388,8 @@ _POSITIVE_FIELDS = (
     "max_base_distance_ratio",
     "fixed_basedrf_mm",
     "fixed_basedrf_deg",
+    "min_motion_spread_mm",
+    "min_tracker_distance_mm",
 )
 _COUNT_FIELDS = (
     ("max_samples", MIN_SAMPLES),
@@ -457,6 +483,20 @@ class CalibrationOptions:
         ``Y' = G⁻¹ Y⁻¹ G⁻¹``, whose translation is of the order of that distance: on the twin
         ``|t(Y)| / |t(G)|`` was 0.11-0.21 on good data and 1.15-1.28 swapped, catching the 8
         swaps the first prior left (tracker 0.8 m away).
+    min_motion_spread_mm, min_tracker_distance_mm
+        Robot *and* tracker poses in metres (as ROS tools write them) agree with each other,
+        so the screw check, which compares the two sides, cannot see them; only the sizes can.
+        Refused as metres when the RMS spread of the TCP positions about their mean is below
+        ``min_motion_spread_mm`` *and* the median distance of the tool DRF from the tracker
+        (``|t(M_j)|``) below ``min_tracker_distance_mm``. A calibration moves the arm hundreds
+        of mm: on the twin (144 draws, 4-6 samples, 8-60° of joint spread, three arms) the TCP
+        spread was 55-601 mm RMS, 0.055-0.6 in metres; 5 mm is 11 times below the smallest
+        and would need an arm spreading 5 m RMS to miss a file in metres. A tracker sees its
+        DRFs hundreds to thousands of mm away (the twin: 718-2,272 mm; an optical tracker's
+        volume begins about half a metre away, an electromagnetic one's some 50 mm from its
+        field generator); 20 mm is 2.5 times below 50 mm and would need a tracker 20 m away
+        to miss metres. Both must hold: an arm that only turns the tool about its TCP (a
+        spread near 0) is not refused, as its tracker is still far away.
     station_tol_mm, station_tol_deg
         Samples whose robot poses are within both of these of a station's first sample belong
         to that station (one robot pose measured again). Motion diversity and the screw check
@@ -495,6 +535,8 @@ class CalibrationOptions:
     max_base_distance_ratio: float = 1.0
     fixed_basedrf_mm: float = 100.0
     fixed_basedrf_deg: float = 5.0
+    min_motion_spread_mm: float = 5.0
+    min_tracker_distance_mm: float = 20.0
     station_tol_mm: float = 1.0
     station_tol_deg: float = 0.5
     max_samples: int = MAX_SAMPLES
@@ -612,6 +654,10 @@ class Calibration:
         The motion-diversity diagnostics.
     rotation_weight_mm_per_rad, loss, loss_scale_mm
         The refinement's settings (see :class:`CalibrationOptions`).
+    pose_pairs_fingerprint
+        :attr:`PoseSamples.fingerprint` of the samples it was made from (``"sha256:..."``);
+        ``None`` when they were not read from a file, or for a file written before trackloop
+        recorded it. :func:`check_pose_pairs` compares it with pairs given later.
     """
 
     T_tcp_tool: Array
@@ -629,8 +675,10 @@ class Calibration:
     rotation_weight_mm_per_rad: float = 500.0
     loss: Loss = "linear"
     loss_scale_mm: float = 1.0
+    pose_pairs_fingerprint: str | None = None
 
     def __post_init__(self) -> None:
+        _check_fingerprint(self.pose_pairs_fingerprint, "pose_pairs_fingerprint")
         for name in ("T_tcp_tool", "T_basedrf_base"):
             a = tf.check_rigid(
                 np.array(getattr(self, name), dtype=np.float64), name=name, atol=1e-6
@@ -759,6 +807,127 @@ def calibration_residuals(
     mm = np.linalg.norm(dt, axis=-1)
     deg = np.degrees(np.linalg.norm(rv, axis=-1))
     return np.asarray(mm, dtype=np.float64), np.asarray(deg, dtype=np.float64)
+
+
+#: Per-sample residuals of a calibration recomputed on its own pose pairs agree with those it
+#: records to round-off: the same numbers through the same arithmetic (0 on the twin, from the
+#: CSV or the same numbers as JSON; 5e-12 mm after a 15-digit re-save; another machine's last
+#: bits). Another recording differs by its noise: on the twin up to 0.0019 mm even at the same
+#: stations with 99 of the same 100 frames averaged, 3 mm for another seed.
+PAIRS_RESIDUAL_TOL_MM = 1e-6
+PAIRS_RESIDUAL_TOL_DEG = 1e-6
+
+
+def _short(fingerprint: str) -> str:
+    return fingerprint[: len("sha256:") + 12] + "…"
+
+
+def check_pose_pairs(calibration: Calibration, samples: PoseSamples) -> str:
+    """Refuse pose pairs that are not those ``calibration`` was made from.
+
+    Pairs from another recording with the same count and labels (the station plan run again,
+    another day's file) would be bootstrapped into a wrong uncertainty that looks right (on the
+    twin 1.3° instead of 0.015°). In order:
+
+    1. the count and the labels equal ``calibration.n_samples`` and ``sample_labels``;
+    2. the fingerprint (:attr:`PoseSamples.fingerprint`, the numbers of the file read) equals
+       :attr:`Calibration.pose_pairs_fingerprint`, where both have one;
+    3. the calibration's per-sample residuals recomputed on the samples
+       (:func:`calibration_residuals`, on the samples validated as :func:`calibrate` does)
+       agree with those it records within :data:`PAIRS_RESIDUAL_TOL_MM` /
+       :data:`PAIRS_RESIDUAL_TOL_DEG`: round-off on its own pairs, noise-sized on others. This
+       also refuses a calibration whose ``X`` or ``Y`` changed after :func:`calibrate`.
+
+    Parameters
+    ----------
+    calibration : Calibration
+    samples : PoseSamples
+        The pairs said to be the calibration's own.
+
+    Returns
+    -------
+    str
+        ``""`` when all three were checked; else a note that the fingerprint could not be
+        (a calibration file written before trackloop recorded one, or samples not read from a
+        file) and the pairs were matched by their residuals alone.
+
+    Raises
+    ------
+    InputError
+        One line naming what differs (count, labels, numbers, residuals) and what to pass.
+    """
+    n = calibration.n_samples
+    if samples.n != n:
+        raise InputError(
+            f"pose pairs: expected the {n} samples the calibration was made from (same "
+            f"labels), got {samples.n} samples"
+        )
+    labels = tuple(samples.labels)
+    if labels != tuple(calibration.sample_labels):
+        theirs = tuple(calibration.sample_labels)
+        j = next((k for k in range(min(n, len(theirs))) if labels[k] != theirs[k]), 0)
+        raise InputError(
+            f"pose pairs: expected the {n} samples the calibration was made from (same "
+            f"labels), got {samples.n} samples with other labels (sample {j} is "
+            f"{labels[j]!r}, the calibration's {theirs[j] if j < len(theirs) else None!r})"
+        )
+    data = samples.validated()
+    mm, deg = calibration_residuals(data, calibration.T_tcp_tool, calibration.T_basedrf_base)
+    d_mm = np.abs(mm - np.asarray(calibration.residual_mm.per_sample, dtype=np.float64))
+    d_deg = np.abs(deg - np.asarray(calibration.residual_deg.per_sample, dtype=np.float64))
+    off = (d_mm > PAIRS_RESIDUAL_TOL_MM) | (d_deg > PAIRS_RESIDUAL_TOL_DEG)
+    w = int(np.argmax(np.maximum(d_mm / PAIRS_RESIDUAL_TOL_MM, d_deg / PAIRS_RESIDUAL_TOL_DEG)))
+    tol = f"{PAIRS_RESIDUAL_TOL_MM:g} mm / {PAIRS_RESIDUAL_TOL_DEG:g}°"
+    residuals = (
+        f"the calibration's residuals on them differ from those it records in "
+        f"{int(off.sum()):,} of {n:,} samples, by up to {d_mm.max():.3g} mm / "
+        f"{d_deg.max():.3g}° ({data.describe(w)}: {mm[w]:.3g} mm / {deg[w]:.3g}° against "
+        f"{calibration.residual_mm.per_sample[w]:.3g} mm / "
+        f"{calibration.residual_deg.per_sample[w]:.3g}° recorded; its own pairs agree within "
+        f"{tol})"
+    )
+    fp_cal, fp = calibration.pose_pairs_fingerprint, samples.fingerprint
+    if fp_cal is not None and fp is not None:
+        if fp != fp_cal:
+            numbers = (
+                f"pose pairs: not those the calibration was made from: the same {n:,} samples "
+                f"and labels, but other numbers (fingerprint {_short(fp)}, calibrate recorded "
+                f"{_short(fp_cal)})"
+            )
+            if off.any():
+                raise InputError(
+                    f"{numbers}, and {residuals}: another recording? pass the pose-pair file "
+                    "the calibration was made from"
+                )
+            raise InputError(
+                f"{numbers}, though the calibration's residuals on them agree within {tol}: "
+                "the same recording re-saved with other digits, or converted to another "
+                "format or layout? pass the very file the calibration was made from, or "
+                "calibrate this one again"
+            )
+        if off.any():
+            raise InputError(
+                f"pose pairs: the calibration's own (the same fingerprint), but {residuals}: "
+                "its T_tcp_tool or T_basedrf_base changed after calibrate (an edited file, an "
+                "online refinement)? use the calibration file calibrate wrote"
+            )
+        return ""
+    if off.any():
+        raise InputError(
+            f"pose pairs: not those the calibration was made from: the same {n:,} samples and "
+            f"labels, but {residuals}: another recording? pass the pose-pair file the "
+            "calibration was made from"
+        )
+    if fp_cal is None:
+        return (
+            "the calibration records no fingerprint of its pose pairs (written before "
+            "trackloop recorded one, or made from samples not read from a file): the pairs "
+            "were matched by the calibration's residuals alone"
+        )
+    return (
+        "the pose pairs were not read from a file (no fingerprint): they were matched by the "
+        "calibration's residuals alone"
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1196,11 +1365,36 @@ def _swap_check(samples: PoseSamples, options: CalibrationOptions) -> str | None
     )
 
 
+def _position_spread(T: Array) -> float:
+    """RMS distance (mm) of the positions of poses (n, 4, 4) from their mean."""
+    t = T[:, :3, 3]
+    return _rms(np.linalg.norm(t - t.mean(axis=0), axis=1))
+
+
+def _metres_check(samples: PoseSamples, options: CalibrationOptions) -> str | None:
+    """Robot and tracker poses both in metres: consistent with each other (the screw check
+    passes them), but an arm that hardly moves seen by a tracker a few mm away."""
+    spread = _position_spread(np.asarray(samples.T_base_tcp))
+    if spread >= options.min_motion_spread_mm:
+        return None
+    t_M = np.asarray(samples.T_tracker_tool)[:, :3, 3]
+    distance = float(np.median(np.linalg.norm(t_M, axis=1)))
+    if distance >= options.min_tracker_distance_mm:
+        return None
+    return (
+        f"robot and tracker poses both look like metres (a ROS tool?): the TCP positions "
+        f"spread {spread:.3g} mm RMS and the tracker sees the tool DRF {distance:.3g} mm away "
+        "(median), but a calibration moves the arm hundreds of mm and a tracker sees its DRFs "
+        f"hundreds to thousands of mm away (refused below {options.min_motion_spread_mm:g} mm "
+        f"and {options.min_tracker_distance_mm:g} mm together); multiply every translation, "
+        "robot and tracker, by 1000 (expected mm)"
+    )
+
+
 def _spread(B: Array) -> tuple[float, float]:
     """RMS distance (mm) of the TCP positions from their mean, and RMS angle (deg) of the TCP
     orientations from their chordal mean."""
-    t = B[:, :3, 3]
-    mm = _rms(np.linalg.norm(t - t.mean(axis=0), axis=1))
+    mm = _position_spread(B)
     R_mean = tf.project_to_so3(B[:, :3, :3].mean(axis=0))
     ang = Rotation.from_matrix(np.swapaxes(B[:, :3, :3], -1, -2) @ R_mean).magnitude()
     return mm, math.degrees(_rms(np.asarray(ang, dtype=np.float64)))
@@ -1518,7 +1712,8 @@ def calibrate(
        (:func:`find_stations`); the relative robot motions between stations must rotate at
        least ``options.min_rotation_deg`` about at least 2 axes at least
        ``options.min_axis_separation_deg`` apart (marginal values go to ``warnings``).
-    2. Plausibility (:class:`ImplausibleCalibrationData` unless ``force``): swapped ``tcp_`` /
+    2. Plausibility (:class:`ImplausibleCalibrationData` unless ``force``): both sides in
+       metres (an arm that hardly moves, a tracker a few mm from its DRF), swapped ``tcp_`` /
        ``tool_`` columns (with a fixed base DRF), and the screw invariant of the translations
        (one side in metres, mixed units, rows out of sync).
     3. OpenCV closed form ``method`` (:func:`solve_closed_form`) on at most
@@ -1551,6 +1746,9 @@ def calibrate(
         The motions cannot determine the calibration (the message says what to add).
     ImplausibleCalibrationData
         The data look wrong in a typical way (the message names the likely cause).
+
+    The samples' :attr:`~PoseSamples.fingerprint` (set when they were read from a file) is
+    kept as :attr:`Calibration.pose_pairs_fingerprint`.
     """
     opts = options or CalibrationOptions()
     m = parse_method(method)
@@ -1576,6 +1774,7 @@ def calibrate(
             raise ImplausibleCalibrationData(f"{message}; {_FORCE_HINT}")
         warnings.append(f"forced: {message}")
 
+    implausible(_metres_check(data, opts))
     implausible(_swap_check(data, opts))
     implausible(_screw_check(mo, opts))
     first = _closed_form_subset(data, m, opts)
@@ -1620,4 +1819,5 @@ def calibrate(
         rotation_weight_mm_per_rad=opts.rotation_weight_mm_per_rad,
         loss=opts.loss,
         loss_scale_mm=opts.loss_scale_mm,
+        pose_pairs_fingerprint=samples.fingerprint,
     )

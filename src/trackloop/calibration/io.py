@@ -12,6 +12,10 @@ Pose pairs: per sample ``j`` the robot TCP pose ``T_base_tcp`` (``B_j``), the to
 - JSON: ``{"format": "trackloop-pose-pairs", "version": 1, "units": "mm", "samples":
   [{"label": ..., "T_base_tcp": 4x4, "T_tracker_tool": 4x4, "T_tracker_basedrf": 4x4}]}``.
 
+Readers record the file's :func:`numbers_fingerprint` in :attr:`PoseSamples.fingerprint`;
+:func:`~trackloop.calibration.calibrate` keeps it and :func:`write_calibration` writes it
+(``pose_pairs_fingerprint``), so pairs given later can be checked to be the calibration's own.
+
 A bad file raises :class:`~trackloop.errors.InputError` naming the file, the line or sample,
 the field and what was expected. Readers check every pose of a file at once (numpy) and word
 the message from the first bad row read again field by field, so 10^5 samples read in about
@@ -36,18 +40,21 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import io
 import json
 import math
 import operator
 import os
+import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal, TypeAlias, get_args
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 import trackloop
@@ -74,6 +81,7 @@ __all__ = [
     "CsvLayout",
     "PoseFileFormat",
     "calibration_to_json",
+    "numbers_fingerprint",
     "read_calibration",
     "read_pose_pairs",
     "write_calibration",
@@ -212,6 +220,37 @@ def _matrices_to_quats(R: Array) -> Array:
     return np.where(q[:, :1] >= 0, q, -q)
 
 
+#: First line hashed by :func:`numbers_fingerprint` (the version of its definition).
+_FINGERPRINT_HEADER = b"trackloop pose-pair numbers, fingerprint version 1\n"
+
+
+def numbers_fingerprint(blocks: Sequence[tuple[str, str, ArrayLike]]) -> str:
+    """``"sha256:<64 hex digits>"``: the SHA-256 of the numbers of a pose-pair file.
+
+    ``blocks`` holds, for ``T_base_tcp``, ``T_tracker_tool`` and ``T_tracker_basedrf`` in
+    that order, ``(name, layout, values)``: ``values`` the ``(n, 7)`` (quaternion layout:
+    ``x_mm, y_mm, z_mm, qw, qx, qy, qz``) or ``(n, 16)`` (matrix layout, row-major; a JSON
+    file's matrices) numbers exactly as the file's text reads (decimal to binary64, correctly
+    rounded), before any conversion or re-orthonormalisation. Hashed: a header line, then per
+    pose a line ``<name> <layout> <n> <k>`` and the numbers as little-endian float64 (``-0``
+    as ``0``), sample by sample.
+
+    So it is the same for every file holding the same numbers: a CSV re-saved with other
+    spacing, quoting, line endings, comments, column order or extra columns, ``1.50`` for
+    ``1.5``; and it does not depend on the machine (the conversions of quaternions and the
+    orthonormalisation go through scipy and LAPACK, whose last bits may differ). The labels
+    are not hashed: they are compared on their own. Other numbers (fewer digits, another
+    layout or format) give another fingerprint.
+    """
+    h = hashlib.sha256(_FINGERPRINT_HEADER)
+    for name, layout, values in blocks:
+        v = np.ascontiguousarray(np.asarray(values, dtype="<f8")) + 0.0  # -0.0 -> 0.0
+        n, k = v.shape
+        h.update(f"{name} {layout} {n} {k}\n".encode())
+        h.update(v.tobytes())
+    return "sha256:" + h.hexdigest()
+
+
 # ---------------------------------------------------------------------------------------------
 # Pose pairs: CSV
 # ---------------------------------------------------------------------------------------------
@@ -286,6 +325,7 @@ def _read_csv(path: Path, text: str, max_samples: int | None = None) -> PoseSamp
     # again one field at a time, which words the message.
     n = len(rows)
     poses: dict[str, Array] = {}
+    blocks: list[tuple[str, str, ArrayLike]] = []
     first_bad = n
     for prefix, (layout, cols) in layouts.items():
         values, bad = _parse_block(rows, cols)
@@ -294,10 +334,15 @@ def _read_csv(path: Path, text: str, max_samples: int | None = None) -> PoseSamp
         if bad.any():
             first_bad = min(first_bad, int(np.argmax(bad)))
         poses[POSE_PREFIXES[prefix]] = T
+        blocks.append((POSE_PREFIXES[prefix], layout, values))
     if first_bad < n:
         _raise_for_row(path, header, rows[first_bad], labels[first_bad], layouts)
     return PoseSamples(
-        poses["T_base_tcp"], poses["T_tracker_tool"], poses["T_tracker_basedrf"], tuple(labels)
+        poses["T_base_tcp"],
+        poses["T_tracker_tool"],
+        poses["T_tracker_basedrf"],
+        tuple(labels),
+        numbers_fingerprint(blocks),
     )
 
 
@@ -435,8 +480,10 @@ def _write_csv(
 
 
 def _load_json(path: Path, text: str) -> Any:
-    try:
-        return json.loads(text)
+    from trackloop import jsontext
+
+    try:  # a whole number beyond a float's range: one line with its key and line
+        return jsontext.loads(text, str(path))
     except json.JSONDecodeError as exc:
         raise InputError(
             f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
@@ -501,10 +548,11 @@ def _matrix_from_json(value: Any, where: str) -> Array:
     return _clean(T)
 
 
-def _rigid_stack(matrices: list[Any], wheres: list[str]) -> Array:
-    """Checked 4x4 lists stacked (k, 4, 4), checked rigid in one go and cleaned as
-    :func:`_clean` does; the first non-rigid one raises through :func:`tf.check_rigid`."""
-    if not matrices:
+def _rigid_stack(matrices: list[Any] | Array, wheres: list[str]) -> Array:
+    """Checked 4x4 lists stacked (k, 4, 4) (or already an array, cleaned in place), checked
+    rigid in one go and cleaned as :func:`_clean` does; the first non-rigid one raises through
+    :func:`tf.check_rigid`."""
+    if len(matrices) == 0:
         return np.zeros((0, 4, 4))
     T = np.asarray(matrices, dtype=np.float64).reshape(-1, 4, 4)
     err = tf.rigidity_error(T)
@@ -580,8 +628,12 @@ def _read_json_pairs(path: Path, text: str, max_samples: int | None = None) -> P
         except InputError:
             _rigid_stack(matrices, wheres)  # a pose read before this one is reported first
             raise
-    T = _rigid_stack(matrices, wheres).reshape(len(samples), 3, 4, 4)
-    return PoseSamples(T[:, 0], T[:, 1], T[:, 2], tuple(labels))
+    raw = np.asarray(matrices, dtype=np.float64).reshape(len(samples), 3, 16)
+    fingerprint = numbers_fingerprint(
+        [(key, "matrix", raw[:, k]) for k, key in enumerate(_SAMPLE_KEYS)]
+    )
+    T = _rigid_stack(raw.reshape(-1, 4, 4), wheres).reshape(len(samples), 3, 4, 4)
+    return PoseSamples(T[:, 0], T[:, 1], T[:, 2], tuple(labels), fingerprint)
 
 
 def _matrix_json(T: Array) -> list[list[float]]:
@@ -743,6 +795,7 @@ def calibration_to_json(
         "trackloop_version": trackloop.__version__,
         "created": created or datetime.now(UTC).isoformat(timespec="seconds"),
         "source": None if source is None else str(source),
+        "pose_pairs_fingerprint": c.pose_pairs_fingerprint,
     }
 
 
@@ -756,12 +809,17 @@ def write_calibration(
     """Write ``calibration`` as a ``trackloop-calibration`` JSON file, atomically.
 
     ``source`` (the pose-pair file it came from) and ``created`` (ISO 8601; default now, UTC)
-    are recorded with the version of trackloop.
+    are recorded with the version of trackloop, and ``pose_pairs_fingerprint`` (the
+    :func:`numbers_fingerprint` of the file its samples were read from, ``null`` for samples
+    not read from a file).
     """
     doc = calibration_to_json(
         calibration, source=None if source is None else str(source), created=created
     )
     return _atomic_write_text(Path(path), _dumps(doc))
+
+
+_FINGERPRINT_TEXT = re.compile(r"sha256:[0-9a-f]{64}")
 
 
 class _Fields:
@@ -801,6 +859,19 @@ class _Fields:
         if self.obj.get(key) is None:
             return None
         return self.integer(key)
+
+    def optional_fingerprint(self, key: str) -> str | None:
+        """``"sha256:"`` and 64 hex digits, or ``None`` when absent or null (added after
+        version 1 files were first written)."""
+        v = self.obj.get(key)
+        if v is None:
+            return None
+        if not (isinstance(v, str) and _FINGERPRINT_TEXT.fullmatch(v)):
+            raise InputError(
+                f'{self.path}: {self._key(key)}: expected "sha256:" and 64 lower-case hex '
+                f"digits, or null, got {v!r}"
+            )
+        return v
 
     def string(self, key: str, *, nullable: bool = False) -> str | None:
         v = self.get(key)
@@ -851,8 +922,8 @@ def read_calibration(path: str | os.PathLike[str]) -> CalibrationFile:
     """Read a ``trackloop-calibration`` JSON file written by :func:`write_calibration`.
 
     Every key :func:`write_calibration` writes is required (no silent defaults), except
-    ``diversity.n_stations``, which files written before it was recorded lack (read as
-    ``None``).
+    ``diversity.n_stations`` and ``pose_pairs_fingerprint``, which files written before they
+    were recorded lack (read as ``None``).
 
     Raises
     ------
@@ -917,6 +988,7 @@ def read_calibration(path: str | os.PathLike[str]) -> CalibrationFile:
         rotation_weight_mm_per_rad=ref.number("rotation_weight_mm_per_rad"),
         loss=loss,  # type: ignore[arg-type]
         loss_scale_mm=ref.number("loss_scale_mm"),
+        pose_pairs_fingerprint=top.optional_fingerprint("pose_pairs_fingerprint"),
     )
     return CalibrationFile(
         calibration=calibration,

@@ -1104,7 +1104,11 @@ def _predict(
 
 @dataclass(frozen=True, eq=False)
 class BootstrapErrors:
-    """Errors ``E_b = X_b⁻¹ X̂`` (k, 4, 4) of the resamples that could be solved."""
+    """Errors ``E_b = X_b⁻¹ X̂`` (k, 4, 4) of the resamples that could be solved.
+
+    ``note``: how the pose pairs were matched to the calibration when not by their fingerprint
+    (:func:`~trackloop.calibration.handeye.check_pose_pairs`), else ``""``.
+    """
 
     T_error: Array
     resamples: int
@@ -1112,6 +1116,7 @@ class BootstrapErrors:
     first_failure: str
     T_tcp_tool: Array
     solved: NDArray[np.intp]  # which resamples (in draw order) T_error holds
+    note: str = ""
 
 
 BootstrapSolver = Literal["batched", "refine"]
@@ -1231,15 +1236,24 @@ def bootstrap_errors(
     A resample whose motions do not determine ``X`` and ``Y`` (singular normal matrix:
     rotations about one axis only) fails and is counted.
 
+    The pairs must be the calibration's own, checked first by
+    :func:`~trackloop.calibration.handeye.check_pose_pairs`: the count and labels, the
+    fingerprint of their file against the one ``calibrate`` recorded, and the calibration's
+    residuals recomputed on them against those it records. Another recording with the same
+    count and labels would otherwise give a wrong uncertainty that looks right (1.3° instead of
+    0.015° on the twin). Without a recorded fingerprint (an older file) the residuals alone
+    decide, and :attr:`BootstrapErrors.note` says so.
+
     Raises
     ------
     InputError
-        The pose pairs are not those of the calibration (count or labels), a bad count or
-        solver, or every resample failed.
+        The pose pairs are not those of the calibration (count, labels, numbers or
+        residuals; one line naming which), a bad count or solver, or every resample failed.
     """
     from trackloop.calibration.handeye import (
         CalibrationOptions,
         PoseSamples,
+        check_pose_pairs,
         refine_calibration,
         solve_closed_form,
     )
@@ -1250,14 +1264,7 @@ def bootstrap_errors(
         raise InputError(
             f"bootstrap solver: expected one of {', '.join(BOOTSTRAP_SOLVERS)}, got {solver!r}"
         )
-    if samples.n != calibration.n_samples or tuple(samples.labels) != tuple(
-        calibration.sample_labels
-    ):
-        raise InputError(
-            f"pose pairs: expected the {calibration.n_samples} samples the calibration was "
-            f"made from (same labels), got {samples.n} samples"
-            + ("" if samples.n != calibration.n_samples else " with other labels")
-        )
+    note = check_pose_pairs(calibration, samples)
     opts = CalibrationOptions(
         rotation_weight_mm_per_rad=calibration.rotation_weight_mm_per_rad,
         loss=calibration.loss,
@@ -1299,7 +1306,7 @@ def bootstrap_errors(
         solved = np.asarray(kept, dtype=np.intp)
     if not errors:
         raise InputError(f"bootstrap: every one of {resamples} resamples failed: {first}")
-    return BootstrapErrors(np.stack(errors), resamples, failed, first, X_hat, solved)
+    return BootstrapErrors(np.stack(errors), resamples, failed, first, X_hat, solved, note)
 
 
 def _bootstrap_summary(
@@ -1348,10 +1355,13 @@ def predict_from_calibration(
         err, residual, rule, gain, strategy, noise, samples_per_resample, noise_runs, seed
     )
     reasons = dict(p.reasons)
+    why = [boot.note] if boot.note else []
     if boot.failed:
-        reasons["bootstrap"] = (
+        why.append(
             f"{boot.failed} of {boot.resamples} resamples could not be solved: {boot.first_failure}"
         )
+    if why:
+        reasons["bootstrap"] = "; ".join(why)
     summary = _bootstrap_summary(boot.T_error, cfg.group, p.trials, boot.failed)
     return replace(p, bootstrap=summary, reasons=reasons)
 
