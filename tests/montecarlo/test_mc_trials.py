@@ -11,6 +11,7 @@ import pytest
 from mc_support import LAB, ROOT, write_json
 
 from trackloop.calibration import calibrate, write_calibration, write_pose_pairs
+from trackloop.errors import InputError
 from trackloop.geometry import transforms as tf
 from trackloop.models import robot_twin as twin
 from trackloop.models.lab import LabLayout
@@ -147,3 +148,22 @@ def test_the_strategy_input_reaches_the_engine() -> None:
     df = run_chunk(Plan(config_from_mapping(m)), 0).table.to_pandas()
     by = df.groupby("strategy")["converged"].mean().to_dict()
     assert by == {"paper": 0.0, "refine": 1.0}
+
+
+def test_the_bootstrap_refuses_the_pairs_of_another_recording(
+    calibration_files: Path, tmp_path: Path
+) -> None:
+    """A study's bootstrap, like predict's, checks that the pairs are the calibration's own:
+    another recording of the same stations is refused before any trial."""
+    scene = scene_for(LabLayout())
+    rng = np.random.default_rng(8)  # another day: the same plan, other numbers
+    arm = twin.sample_true_robot(scene.robot, twin.ACCURACY_PRESETS["paper_lwr4plus"], rng)
+    other = simulate_calibration_samples(scene, arm, rng, n_samples=15, frames=10)
+    write_pose_pairs(calibration_files / "other.csv", other)
+    m = copy.deepcopy(LAB)
+    m["study"].update(trials=40, chunk_size=20)
+    boot = {"calibration": "cal.json", "pairs": "other.csv", "resamples": 10}
+    m["inputs"]["calibration_error"] = {"bootstrap": boot}
+    cfg = load_config(write_json(calibration_files / "other.json", m))
+    with pytest.raises(InputError, match="not those the calibration was made from"):
+        run_study(cfg, tmp_path / "out")

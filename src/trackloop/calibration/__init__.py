@@ -19,6 +19,7 @@ from trackloop.calibration.handeye import (
     assess_motion_diversity,
     calibrate,
     calibration_residuals,
+    check_pose_pairs,
     find_stations,
     opencv_method,
     parse_method,
@@ -30,6 +31,7 @@ from trackloop.calibration.handeye import (
 )
 from trackloop.calibration.io import (
     CalibrationFile,
+    numbers_fingerprint,
     read_calibration,
     read_pose_pairs,
     write_calibration,
@@ -52,7 +54,9 @@ __all__ = [
     "assess_motion_diversity",
     "calibrate",
     "calibration_residuals",
+    "check_pose_pairs",
     "find_stations",
+    "numbers_fingerprint",
     "opencv_method",
     "parse_method",
     "pose_error",

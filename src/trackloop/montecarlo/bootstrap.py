@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from trackloop.calibration import (
     PoseSamples,
     calibrate,
+    check_pose_pairs,
     pose_error,
     read_calibration,
     read_pose_pairs,
@@ -51,6 +52,10 @@ def bootstrap_errors(spec: Bootstrap, rng: np.random.Generator) -> BootstrapResu
     """
     cf = read_calibration(spec.calibration)
     samples = read_pose_pairs(spec.pairs)
+    try:  # the pairs of another recording would bootstrap a wrong uncertainty that looks right
+        check_pose_pairs(cf.calibration, samples)
+    except InputError as exc:
+        raise InputError(f"bootstrap: {spec.pairs}: {exc}") from None
     method, refine = cf.calibration.method, cf.calibration.refined
     try:
         full = calibrate(samples, method, refine=refine)
