@@ -108,7 +108,17 @@ def loads(text: str, where: str, **kwargs: Any) -> Any:
     with a whole number over :data:`MAX_WHOLE` (or too long for Python to convert) refused as
     :class:`InputError`. Syntax errors are :class:`json.JSONDecodeError` as from
     :func:`json.loads`."""
-    data = json.loads(text, parse_int=_parse_int, **kwargs)
+    long: list[_TooLong] = []
+
+    def parse_int(number: str) -> Any:
+        v = _parse_int(number)
+        if isinstance(v, _TooLong):
+            long.append(v)
+        return v
+
+    data = json.loads(text, parse_int=parse_int, **kwargs)
+    if not long:  # the usual case: no walk over a large document
+        return data
     return check_whole_numbers(data, text, where)
 
 
