@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import gc
 import os
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -62,3 +64,17 @@ def rigid_poses(draw: st.DrawFn, max_mm: float = 500.0) -> np.ndarray:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20141)
+
+
+@pytest.fixture
+def frozen_heap() -> Iterator[None]:
+    """The session's heap kept out of the garbage collector during a test with tight timing: a
+    full collection of a long test session's objects (hundreds of ms late in the suite) stalls
+    every thread of the process, a server's and its client's alike, which in a real set-up are
+    two processes."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()

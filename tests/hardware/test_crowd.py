@@ -35,6 +35,9 @@ from trackloop.models.lab import build_scene
 
 from conftest import pose_error
 
+#: Tight timeouts between a server and a client in one process: no GC pause between them.
+pytestmark = pytest.mark.usefixtures("frozen_heap")
+
 WAIT_BOUND_S = 0.25  # the longest a reading client may wait for the next frame
 
 

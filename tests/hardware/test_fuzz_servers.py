@@ -73,6 +73,9 @@ from trackloop.models.lab import build_scene
 
 from conftest import pose_error
 
+#: Tight timeouts between a server and a client in one process: no GC pause between them.
+pytestmark = pytest.mark.usefixtures("frozen_heap")
+
 MARGIN = 0.5  # slack for a loaded CI machine, s
 T_STAMP = 1_700_000_000.0  # tracker clock of the hostile PLUS, UTC seconds
 

@@ -48,6 +48,9 @@ from trackloop.targeting import StopRule, TargetingLoop
 
 from conftest import pose_error
 
+#: Tight timeouts between a server and a client in one process: no GC pause between them.
+pytestmark = pytest.mark.usefixtures("frozen_heap")
+
 STREAMED = (CURRENT_POSITION, CURRENT_JOINTS)
 
 

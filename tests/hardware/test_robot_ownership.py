@@ -40,6 +40,9 @@ from trackloop.models.lab import build_scene
 
 from conftest import pose_error
 
+#: Tight timeouts between a server and a client in one process: no GC pause between them.
+pytestmark = pytest.mark.usefixtures("frozen_heap")
+
 STREAMED = (CURRENT_POSITION, CURRENT_JOINTS)
 
 
