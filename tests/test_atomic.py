@@ -72,8 +72,8 @@ def test_a_null_device_as_output_discards_and_stays_a_device(tmp_path, pairs, ca
 
 def test_a_full_device_is_a_one_line_error_and_stays_a_device(tmp_path, pairs, capsys):
     full = _node(tmp_path / "full", stat.S_IFCHR, 1, 7)
-    # exit 2 (an InputError naming the file) or the CLI's own exit code of a failed write
-    assert main(["calibrate", str(pairs), "--out", str(full)]) in (2, 7)
+    # the CLI's exit code of a failed write, whatever layer met it
+    assert main(["calibrate", str(pairs), "--out", str(full)]) == 7
     line = _one_error(capsys.readouterr().err)
     assert "cannot write" in line and "No space left on device" in line
     assert _same_node(full, stat.S_IFCHR, 1, 7)

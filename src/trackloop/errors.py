@@ -40,3 +40,20 @@ class RobotError(TrackloopError):
 class SafetyStop(TrackloopError):
     """The safety supervisor refused a command or stopped the session; the message says which
     limit and by how much."""
+
+
+class OutputError(TrackloopError):
+    """An output could not be written because of the file system (a full disk, a file-size
+    limit, a read-only or failing disk: :data:`WRITE_ERRNOS`), not because of the user's input:
+    the CLI exits 7 with one line, and the earlier output is kept whole."""
+
+
+def _write_errnos() -> frozenset[int]:
+    import errno
+
+    names = ("ENOSPC", "EFBIG", "EDQUOT", "EROFS", "EIO")
+    return frozenset(getattr(errno, n) for n in names if hasattr(errno, n))
+
+
+#: ``errno`` values of a failed write: the file system's answer, not the user's mistake.
+WRITE_ERRNOS: frozenset[int] = _write_errnos()

@@ -51,7 +51,7 @@ from typing import IO, Any
 import numpy as np
 
 from trackloop import __version__
-from trackloop.errors import InputError, TrackloopError
+from trackloop.errors import InputError, OutputError
 
 FORMAT = "trackloop-session"
 VERSION = 2
@@ -64,7 +64,7 @@ _CHAIN_HEX = 32
 _TAIL = re.compile(rb',"chain":"([0-9a-f]{32})"\}$')
 
 
-class LogWriteError(TrackloopError):
+class LogWriteError(OutputError):
     """A session-log line could not be written (a full disk, a file-size limit): the log holds
     every line before it, whole, and the run must stop before it sends anything more."""
 

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 import trackloop
 from trackloop.calibration import Method, PoseSamples, calibrate
 from trackloop.calibration import io as cio
-from trackloop.errors import InputError, NotRigidError
+from trackloop.errors import InputError, NotRigidError, OutputError
 from trackloop.geometry import transforms as tf
 
 
@@ -382,7 +382,7 @@ def test_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(os, "replace", failing_replace)
-    with pytest.raises(InputError, match=r"cal\.json: cannot write \(No space left on device\)"):
+    with pytest.raises(OutputError, match=r"cal\.json: cannot write \(No space left on device\)"):
         cio.write_calibration(path, calibrate(_calibration_samples()))
     assert path.read_text() == "old content"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.json"]

@@ -67,7 +67,7 @@ from trackloop.calibration.handeye import (
     ResidualStats,
     parse_method,
 )
-from trackloop.errors import InputError
+from trackloop.errors import WRITE_ERRNOS, InputError, OutputError
 from trackloop.geometry import transforms as tf
 from trackloop.validate import whole
 
@@ -146,11 +146,13 @@ def _read_text(path: Path) -> str:
 
 def _atomic_write_text(path: Path, text: str) -> Path:
     """Write ``text`` to ``path`` atomically (:func:`trackloop.atomic.write_text`); a file
-    system error becomes an :class:`InputError` naming the file."""
+    system error becomes an :class:`InputError` naming the file (an :class:`OutputError` for a
+    full disk and its kin: the user's input was fine)."""
     try:
         return atomic.write_text(path, text)
     except OSError as exc:
-        raise InputError(f"{path}: cannot write ({exc.strerror})") from None
+        kind = OutputError if exc.errno in WRITE_ERRNOS else InputError
+        raise kind(f"{path}: cannot write ({exc.strerror})") from None
 
 
 def _is_number_list(obj: list[Any]) -> bool:

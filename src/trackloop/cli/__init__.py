@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import codecs
-import errno
 import io
 import os
 import signal
@@ -29,7 +28,7 @@ from typing import Any
 
 from trackloop import __version__
 from trackloop.cli._args import HelpFormatter, ascii_text
-from trackloop.errors import TrackloopError
+from trackloop.errors import WRITE_ERRNOS, OutputError, TrackloopError
 
 #: Exit code of a bad input (an option, a config, a file): one line on stderr.
 EXIT_INPUT = 2
@@ -38,12 +37,6 @@ EXIT_INPUT = 2
 EXIT_WRITE = 7
 #: Exit code when stdout was closed by its reader: 128 + SIGPIPE (13).
 EXIT_PIPE = 141
-#: ``errno`` values of a failed write: the file system's answer, not the user's mistake.
-WRITE_ERRNOS = frozenset(
-    getattr(errno, name)
-    for name in ("ENOSPC", "EFBIG", "EDQUOT", "EROFS", "EIO")
-    if hasattr(errno, name)
-)
 #: The error handler of stdout / stderr for a character their encoding lacks.
 ASCII_ERRORS = "trackloop-ascii"
 
@@ -180,6 +173,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:
         _stdout_to_devnull()
         return EXIT_PIPE
+    except OutputError as exc:  # a full disk as a library raised it, named
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return EXIT_WRITE
     except TrackloopError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
