@@ -34,13 +34,21 @@ class Lab:
                 self.proc.wait(timeout=10)
 
 
-def start_lab(folder: Path, extra: str = "", move_s: float = 0.05, error_deg: float = 10.0) -> Lab:
+def start_lab(
+    folder: Path,
+    extra: str = "",
+    move_s: float = 0.05,
+    error_deg: float = 10.0,
+    tracker_extra: str = "",
+) -> Lab:
     folder.mkdir(parents=True, exist_ok=True)
     cfg = folder / "lab.toml"
     cfg.write_text(
         f"[calibration_error]\nangle_deg = {error_deg}\naxis = [1.0, 1.0, 1.0]\n"
         "[tracker_server]\nport = 0\nframes = 10\n"
-        f"[robot_server]\nport = 0\nmove_duration_s = {move_s}\n" + extra,
+        + tracker_extra
+        + f"[robot_server]\nport = 0\nmove_duration_s = {move_s}\n"
+        + extra,
         encoding="utf-8",
     )
     proc = subprocess.Popen(
@@ -354,3 +362,76 @@ def test_sigterm_mid_move_stops_the_arm_and_ends_the_log(tmp_path: Path) -> None
     s = read_session(log)
     assert s.end is not None and s.end["outcome"] == "terminated" and s.end["exit_code"] == 143
     assert "stop_sent" in [e["what"] for e in s.events]
+
+
+def test_a_frozen_tracker_stream_stops_the_run_at_the_next_measurement(tmp_path: Path) -> None:
+    """Over the wire, every strategy: the virtual lab's tool stream freezes after the robot's
+    first move (today the paper's loop walked 47 mm in 40 moves): stopped `tracking_frozen`,
+    exit 3, within one move of the first frozen measurement."""
+    lab = start_lab(tmp_path, tracker_extra="freeze_tool_after_moves = 1\n")
+    try:
+        for strategy in ("paper", "adaptive", "refine"):
+            cfg = target_config(
+                lab, f"frozen-{strategy}.toml", f'[loop]\nstrategy = "{strategy}"\ntol_mm = 1e-6\n'
+            )
+            proc = run_target(cfg)
+            assert proc.returncode == 3, proc.stdout + proc.stderr
+            assert "tracking frozen" in proc.stdout
+            s = read_session(lab.folder / f"frozen-{strategy}.toml.jsonl")
+            assert s.iterations[-1]["decision"] == "tracking_frozen"
+            # the stream froze while the first move settled: that move, and at most one more
+            # (sent on the first frozen measurement), before the freeze is seen
+            assert sum(1 for e in s.events if e["what"] == "sent") <= 2
+    finally:
+        lab.stop()
+
+
+def test_an_intruders_target_during_a_run_is_refused_and_the_run_reaches(tmp_path: Path) -> None:
+    """A second client on the robot port sends TGT_ +30 mm while `target` runs (today the robot
+    ACKed and moved 30 mm): the robot refuses it (STATUS 5 ACCESS_DENIED), the arm does not go
+    there, and the run reaches its target."""
+    from trackloop.hardware.igtl import Status, encode_transform
+    from trackloop.hardware.robot_link import CURRENT_POSITION, MOVE_PREFIX
+    from trackloop.hardware.transport import connect
+
+    lab = start_lab(tmp_path, move_s=0.4)
+    try:
+        cfg = target_config(lab, "intruded.toml")
+        proc = subprocess.Popen(
+            [*TRACKLOOP, "target", "--config", str(cfg)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        log = lab.folder / "intruded.toml.jsonl"
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and (
+            not log.exists() or b'"what":"sent"' not in log.read_bytes()
+        ):
+            time.sleep(0.01)
+        intruder = connect("127.0.0.1", lab.robot, timeout_s=2.0)
+        answer = None
+        try:
+            T = None
+            until = time.monotonic() + 5.0
+            while T is None and time.monotonic() < until:
+                m = intruder.read_message(0.2)
+                if m is not None and m.device == CURRENT_POSITION:
+                    T = m.content.matrix.copy()  # type: ignore[union-attr]
+            assert T is not None
+            T[2, 3] += 30.0
+            intruder.send(encode_transform("TGT_1", T, time.time()), 1.0)
+            until = time.monotonic() + 5.0
+            while answer is None and time.monotonic() < until:
+                m = intruder.read_message(0.2)
+                if m is not None and m.device == f"{MOVE_PREFIX}1":
+                    answer = m.content
+        finally:
+            intruder.close()
+        out, err = proc.communicate(timeout=60)
+    finally:
+        lab.stop()
+    assert isinstance(answer, Status) and answer.code == 5, answer
+    assert proc.returncode == 0, out + err
+    s = read_session(log)
+    assert s.end is not None and s.end["outcome"] == "reached"

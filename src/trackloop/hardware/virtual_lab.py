@@ -244,7 +244,13 @@ class CalibrationErrorSettings:
 
 @dataclass(frozen=True)
 class TrackerServerSettings:
-    """The PLUS-style tracker stream (``[tracker_server]``)."""
+    """The PLUS-style tracker stream (``[tracker_server]``).
+
+    ``freeze_tool_after_moves``: a rehearsal fault. Once the robot has made that many moves,
+    the tool's last measured pose is sent again and again, bit for bit, with fresh timestamps,
+    as a hung tracking pipeline does (0: never); ``trackloop target`` must stop with
+    ``tracking_frozen`` (docs/safety.md).
+    """
 
     port: int = DEFAULT_TRACKER_PORT
     rate_hz: float = 50.0
@@ -256,12 +262,16 @@ class TrackerServerSettings:
     reference_name: str = "ReferenceToTracker"
     target_name: str = "TargetToTracker"
     max_clients: int = DEFAULT_MAX_CLIENTS
+    freeze_tool_after_moves: int = 0
 
     def __post_init__(self) -> None:
         _set(
             self,
             port=_int(self.port, "port", 0, 65535),
             max_clients=_int(self.max_clients, "max_clients", 1, MAX_CLIENTS_LIMIT),
+            freeze_tool_after_moves=_int(
+                self.freeze_tool_after_moves, "freeze_tool_after_moves", 0, 10_000
+            ),
             rate_hz=_num(self.rate_hz, "rate_hz", 0.0, _MAX_RATE_HZ, lo_open=True),
             frames=_int(self.frames, "frames", 1, 10_000),
             noise=_flag(self.noise, "noise"),
@@ -524,6 +534,9 @@ class TrackedTool:
     name: str
     true_pose: Callable[[], ArrayLike]
     drf: trk.DRF | None = None
+    #: When it returns true, the tool's last measured pose is sent again and again, bit for bit,
+    #: with fresh timestamps (a hung tracking pipeline: a rehearsal fault); ``None``: never.
+    frozen: Callable[[], bool] | None = None
 
 
 class PlusTrackerServer:
@@ -589,6 +602,7 @@ class PlusTrackerServer:
         self.send_valid_only = bool(send_valid_only)
         self.keepalive_s = _num(keepalive_s, "keepalive_s", 0.0, 60.0, lo_open=True)
         self.frame_count = 0
+        self._held: dict[str, tuple[Array, int]] = {}  # each tool's last pose, for a freeze
         self._last_sent: dict[IgtlStream, float] = {}
         self._stop = threading.Event()
         self._server = IgtlServer(
@@ -629,13 +643,18 @@ class PlusTrackerServer:
         v1: list[bytes] = []
         v2: list[bytes] = []
         for tool in self.tools:
-            T_true = np.asarray(tool.true_pose(), dtype=np.float64)
-            if tool.drf is None:
-                T, reason = T_true, int(trk.Reason.OK)
+            held = self._held.get(tool.name)
+            if held is not None and tool.frozen is not None and tool.frozen():
+                T, reason = held
             else:
-                m = trk.measure(self.model, tool.drf, T_true, self.rng, self.frames)
-                reason = int(m.reason)
-                T = np.asarray(m.T_tracker_drf) if bool(m.valid) else np.eye(4)
+                T_true = np.asarray(tool.true_pose(), dtype=np.float64)
+                if tool.drf is None:
+                    T, reason = T_true, int(trk.Reason.OK)
+                else:
+                    m = trk.measure(self.model, tool.drf, T_true, self.rng, self.frames)
+                    reason = int(m.reason)
+                    T = np.asarray(m.T_tracker_drf) if bool(m.valid) else np.eye(4)
+                self._held[tool.name] = (T, reason)
             ok = reason == int(trk.Reason.OK)
             if not ok and self.send_valid_only:
                 continue
@@ -763,8 +782,10 @@ class VirtualLab:
         model = self.scene.tracker if t.noise else replace(self.scene.tracker, fle_sigma_mm=0.0)
         G = self.scene.T_tracker_basedrf
         target = self.scene.T_tracker_target
+        k = t.freeze_tool_after_moves
+        frozen = (lambda: self.twin.moves >= k) if k else None
         tools = [
-            TrackedTool(t.tool_name, self.true_T_tracker_tool, self.scene.tool_drf),
+            TrackedTool(t.tool_name, self.true_T_tracker_tool, self.scene.tool_drf, frozen),
             TrackedTool(t.reference_name, lambda: G, self.scene.base_drf),
             TrackedTool(t.target_name, lambda: target, None),
         ]
