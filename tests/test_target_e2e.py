@@ -277,12 +277,20 @@ def test_refine_reaches_past_the_paper_limit_and_saves_its_calibration(tmp_path:
         lab.stop()
 
 
-def test_ctrl_c_mid_move_stops_the_arm_and_ends_the_log(tmp_path: Path) -> None:
-    """SIGINT while the robot moves: a STOP goes to the robot, the log gets its end line
-    (`interrupted`), exit 130, and no command follows."""
+@pytest.mark.parametrize(
+    ("sig", "code", "outcome"),
+    [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")],
+    ids=["ctrl-c", "sigterm"],
+)
+def test_a_signal_mid_move_stops_the_arm_and_ends_the_log(
+    tmp_path: Path, sig: signal.Signals, code: int, outcome: str
+) -> None:
+    """Ctrl-C (SIGINT), or SIGTERM from a supervising process (systemd, a test harness), while
+    the robot moves: a STOP goes to the robot, the log gets its end line with the outcome, the
+    exit code is 128 + the signal, and no command follows."""
     lab = start_lab(tmp_path, move_s=1.5)
     try:
-        cfg = target_config(lab, name="int.toml")
+        cfg = target_config(lab, name="sig.toml")
         cfg.write_text(cfg.read_text() + "[loop]\ntol_mm = 1e-6\n", encoding="utf-8")
         proc = subprocess.Popen(
             [*TRACKLOOP, "target", "--config", str(cfg)],
@@ -290,21 +298,20 @@ def test_ctrl_c_mid_move_stops_the_arm_and_ends_the_log(tmp_path: Path) -> None:
             stderr=subprocess.PIPE,
             text=True,
         )
-        log = tmp_path / "int.toml.jsonl"
+        log = tmp_path / "sig.toml.jsonl"
         deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline and (
             not log.exists() or b'"what":"ack"' not in log.read_bytes()
         ):
             time.sleep(0.01)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         out, err = proc.communicate(timeout=30)
     finally:
         lab.stop()
-    assert proc.returncode == 130, out + err
+    assert proc.returncode == code, out + err
     s = read_session(log)
-    assert s.end is not None and s.end["outcome"] == "interrupted"
-    whats = [e["what"] for e in s.events]
-    assert "stop_sent" in whats
+    assert s.end is not None and s.end["outcome"] == outcome and s.end["exit_code"] == code
+    assert "stop_sent" in [e["what"] for e in s.events]
     assert sum(1 for e in s.events if e["what"] == "sent") == 1  # nothing after the first move
 
 
@@ -333,35 +340,6 @@ def test_a_full_disk_stops_the_run_with_its_own_exit_code(tmp_path: Path) -> Non
     assert sum(1 for e in s.events if e["what"] == "sent") <= sum(
         1 for it in s.iterations if it["decision"] == "move"
     )
-
-
-def test_sigterm_mid_move_stops_the_arm_and_ends_the_log(tmp_path: Path) -> None:
-    """A supervisor process (systemd, a test harness) ends the run with SIGTERM: handled as
-    Ctrl-C is, exit 143, outcome `terminated` in the log."""
-    lab = start_lab(tmp_path, move_s=1.5)
-    try:
-        cfg = target_config(lab, name="term.toml")
-        cfg.write_text(cfg.read_text() + "[loop]\ntol_mm = 1e-6\n", encoding="utf-8")
-        proc = subprocess.Popen(
-            [*TRACKLOOP, "target", "--config", str(cfg)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        log = tmp_path / "term.toml.jsonl"
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline and (
-            not log.exists() or b'"what":"ack"' not in log.read_bytes()
-        ):
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        lab.stop()
-    assert proc.returncode == 143, out + err
-    s = read_session(log)
-    assert s.end is not None and s.end["outcome"] == "terminated" and s.end["exit_code"] == 143
-    assert "stop_sent" in [e["what"] for e in s.events]
 
 
 def test_a_frozen_tracker_stream_stops_the_run_at_the_next_measurement(tmp_path: Path) -> None:
