@@ -26,3 +26,24 @@ def test_every_cited_doc_exists(path: Path) -> None:
     text = path.read_text(encoding="utf-8")
     missing = sorted({m for m in DOC_PATH.findall(text) if not (ROOT / m).is_file()})
     assert not missing, f"{path.relative_to(ROOT)} cites {missing}, which do not exist"
+
+
+#: ``tests/x.py::test_name`` and, after one of those, ``::test_name`` in the same file.
+TEST_REF = re.compile(r"`(tests/[\w/]+\.py)?::(test_\w+)")
+
+
+def test_every_test_the_safety_case_names_exists() -> None:
+    """docs/safety.md ties each hazard to the test that shows its control: each test named
+    there must be a test of the suite (a renamed test would leave a hazard unverified)."""
+    text = (ROOT / "docs" / "safety.md").read_text(encoding="utf-8")
+    named, missing = 0, []
+    for row in text.splitlines():
+        current: str | None = None
+        for m in TEST_REF.finditer(row):
+            current = m.group(1) or current
+            assert current is not None, f"::{m.group(2)} names no file before it: {row[:80]}"
+            source = (ROOT / current).read_text(encoding="utf-8")
+            named += 1
+            if not re.search(rf"^(async )?def {m.group(2)}\b", source, re.MULTILINE):
+                missing.append(f"{current}::{m.group(2)}")
+    assert named >= 40 and not missing, missing
