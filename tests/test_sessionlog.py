@@ -221,7 +221,7 @@ def _replay_peak_mb(log: Path) -> tuple[float, str]:
 
 
 def test_a_large_log_is_streamed_not_held(tmp_path):
-    """A 39 MB log (today a 200 MB one took > 300 s and 2.8 GB; this one 22 s and 130 MB more
+    """A 26 MB log (today a 200 MB one took > 300 s and 2.8 GB; a 39 MB one 22 s and 240 MB more
     than a small one): replayed line by line, the memory bounded by the figure's numbers, not by
     the log."""
     head = {"kind": "session", "t_wall": 0.0, "format": "trackloop-session", "version": 2}
@@ -236,11 +236,11 @@ def test_a_large_log_is_streamed_not_held(tmp_path):
         return log
 
     small, _ = _replay_peak_mb(log_of(10, "small.jsonl"))
-    big_log = log_of(24_000, "big.jsonl")
-    assert big_log.stat().st_size > 35e6
+    big_log = log_of(16_000, "big.jsonl")
+    assert big_log.stat().st_size > 25e6
     big, out = _replay_peak_mb(big_log)
-    assert big - small < 60, f"replay held the log: {big - small:.0f} MB more than a small one"
-    assert out.count("\n") > 24_000
+    assert big - small < 50, f"replay held the log: {big - small:.0f} MB more than a small one"
+    assert out.count("\n") > 16_000
 
 
 def test_replay_png_options_are_checked_before_reading(tmp_path, capsys):

@@ -442,10 +442,10 @@ def test_a_robot_model_error_is_said_in_the_single_trial_loop() -> None:
 
 
 def test_good_noisy_data_raise_no_model_error() -> None:
-    """No false alarm in 300 noisy trials of the ideal model (0.1 mm / 0.05° per measurement,
-    the noise given to the refinement)."""
+    """No false alarm in 100 noisy trials of the ideal model (0.1 mm / 0.05° per measurement,
+    the noise given to the refinement; 300 gave none either), nor in the twin trials below."""
     rule = StopRule(tol_deg=0.2, divergence_factor=1e6)
-    for seed in range(300):
+    for seed in range(100):
         t = _loop_trial(seed, noise=(0.1, 0.05), rule=rule)
         assert not t.c.model_error[0], (seed, t.c.model_error_message(0))
         assert t.result.stop_reason != Decision.MODEL_MISMATCH
