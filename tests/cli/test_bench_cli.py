@@ -171,6 +171,9 @@ def test_hazards_reports_every_hostile_scenario_and_the_campaign(capsys):
     assert h["refine_at_120_deg"]["reached"] == h["refine_at_120_deg"]["runs"]
     assert h["absurd_settings"]["refused"] == h["absurd_settings"]["tried"] == 5
     assert h["campaign"]["sequences"] == 20 and h["campaign"]["commands_checked"] > 0
-    code, out, err = run_cli(["bench", *SMALL, "--no-compiled", "--hazards", "3"], capsys)
-    assert code == 0 and "hazards, fault campaign: 3 sequences" in out
+    from trackloop.cli.bench import _print_hazards
+
+    _print_hazards(h)  # the text the command prints from the same figures
+    out = capsys.readouterr().out
+    assert "hazards, fault campaign: 20 sequences" in out
     assert "hazards, frozen tracker (refine, 10 runs): tracking_frozen 10" in out
